@@ -7,8 +7,9 @@ randomized methods) plus noise of 1e-4 and a mean flow of 1. Usage::
     python benchmarks/bench_pod.py [--n N] [--m M] [--rank R] [--method M] [--compare]
                                    [--n-ref N_REF]
 
-Default ``method='auto'`` (randomized at this size). ``--compare`` also times
-``method='snapshots'`` (the exact method of snapshots) on the same data. Accuracy: the
+Default ``method='auto'`` (randomized at this size). ``--compare`` also times the
+randomized method with ``mixed_precision=False`` (all float64) and ``method='snapshots'``
+(the exact method of snapshots) on the same data. Accuracy: the
 captured energy fraction (exact total energy from the data) and, on a smaller instance
 (``N_REF`` rows, default 10^4, same generator and snapshot count), the chosen method's
 leading singular values and captured energy against LAPACK's full SVD. Set
@@ -47,9 +48,10 @@ def cpu_seconds() -> float:
     return ru.ru_utime + ru.ru_stime
 
 
-def timed_pod(q: np.ndarray, rank: int, method: str) -> tuple[POD, float, float]:
+def timed_pod(q: np.ndarray, rank: int, method: str,
+              mixed_precision: bool = True) -> tuple[POD, float, float]:
     t0, c0 = time.perf_counter(), cpu_seconds()
-    pod = POD(q, rank=rank, method=method)
+    pod = POD(q, rank=rank, method=method, mixed_precision=mixed_precision)
     return pod, time.perf_counter() - t0, cpu_seconds() - c0
 
 
@@ -60,7 +62,8 @@ def main() -> None:
     ap.add_argument("--rank", type=int, default=50)
     ap.add_argument("--method", default="auto",
                     choices=["auto", "svd", "snapshots", "randomized"])
-    ap.add_argument("--compare", action="store_true", help="also time method='snapshots'")
+    ap.add_argument("--compare", action="store_true",
+                    help="also time the all-float64 randomized method and 'snapshots'")
     ap.add_argument("--n-ref", type=int, default=10_000)
     args = ap.parse_args()
     n, m, rank = args.n, args.m, args.rank
@@ -85,11 +88,15 @@ def main() -> None:
     q = make_snapshots(n, m)
     gen_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
     print(f"  data {q.nbytes / 2**30:.2f} GiB (max RSS after making it {gen_rss:.2f} GiB)")
-    for method in [args.method] + (["snapshots"] if args.compare else []):
-        pod, wall, cpu = timed_pod(q, rank, method)
+    runs = [(args.method, True)]
+    if args.compare:
+        runs += [("randomized", False), ("snapshots", True)]
+    for method, mixed in runs:
+        pod, wall, cpu = timed_pod(q, rank, method, mixed)
         peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
         ortho = np.max(np.abs(pod.modes.T @ pod.modes - np.eye(rank)))
-        print(f"  method={pod.method:10s} wall {wall:6.2f} s  CPU {cpu:6.2f} s  peak RSS "
+        sketch = f" (first iteration {pod.sketch_dtype})" if pod.sketch_dtype else ""
+        print(f"  method={pod.method}{sketch} wall {wall:6.2f} s  CPU {cpu:6.2f} s  peak RSS "
               f"{peak:.2f} GiB  |  energy of {rank} modes {pod.cumulative_energy[rank - 1]:.12f}"
               f"  s[{rank - 1}]/s[0] {pod.singular_values[rank - 1] / pod.singular_values[0]:.3e}"
               f"  max|V^T V - I| {ortho:.1e}")

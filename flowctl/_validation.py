@@ -30,7 +30,12 @@ def as_finite_array(value: Any, name: str, *, ndim: int | tuple[int, ...] | None
         allowed = (ndim,) if isinstance(ndim, int) else tuple(ndim)
         if arr.ndim not in allowed:
             raise ValueError(f"{name} must have ndim in {allowed}, got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
+    # One reduction instead of an n-sized boolean temporary: a sum of finite values is
+    # finite unless it overflows, and any NaN/inf makes it non-finite, so the exact
+    # element-wise check runs only when the sum is not finite.
+    with np.errstate(over="ignore", invalid="ignore"):
+        total = arr.sum()
+    if not np.isfinite(total) and not np.all(np.isfinite(arr)):
         bad = int(np.size(arr) - np.count_nonzero(np.isfinite(arr)))
         raise ValueError(f"{name} contains {bad} non-finite value(s) (NaN or inf)")
     return arr

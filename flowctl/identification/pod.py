@@ -28,6 +28,16 @@ _BLOCK_BYTES = 64 * 2**20
 _RAND_POWER_ITERS = 2
 _RAND_AUTO_MIN_SIZE = 500  # 'auto' keeps the exact methods below this min(n, m)
 _RAND_BLOCK_BYTES = 8 * 2**20
+# Mixed precision: the first application of K may run in float32 (about 2.5x the float64
+# GEMM rate here). Its round-off perturbs that iterate by ~u32 s_0^2 in every direction,
+# i.e. by u32 (s_0 / s_l)^2 relative to the tail components s_l^2 that set the float64
+# method's own error; after the remaining float64 iteration and Rayleigh-Ritz the added
+# error is that fraction of the float64 error. The float32 pass is kept only when this
+# fraction, estimated from the Ritz values of the first iterate (lower bounds, so the
+# estimate errs on the safe side), is at most _MIXED_MAX_FRACTION; otherwise the whole
+# iteration is repeated in float64 from the same start.
+_U32 = float(np.finfo(np.float32).eps) / 2
+_MIXED_MAX_FRACTION = 0.1
 
 
 def _rand_oversampling(rank: int) -> int:
@@ -160,6 +170,15 @@ class POD(_PODBasis):
         ``16 l <= min(n, m)``; otherwise ``'snapshots'`` when ``n > 4 m``, else ``'svd'``.
     seed : int, optional
         Seed of the Gaussian test matrix of ``method='randomized'`` (reproducible results).
+    mixed_precision : bool, optional
+        ``method='randomized'`` only (default True): run the first of the two subspace
+        iterations in float32 (the data are centred in float64 first, so a dominant mean
+        does not cancel) and the second iteration and the Rayleigh-Ritz step in float64.
+        The float32 pass is kept only when its round-off can add at most 10 % to the
+        float64 method's own error, i.e. when ``u32 (s_0 / s_(l-1))^2 <= 0.1`` (``u32``
+        the float32 unit round-off, checked on the Ritz values after the first iteration);
+        otherwise the iteration is repeated in float64 from the same start and the result
+        equals ``mixed_precision=False`` bit for bit. ``sketch_dtype`` says which ran.
 
     Attributes
     ----------
@@ -188,11 +207,14 @@ class POD(_PODBasis):
         The cell weights.
     method : str
         The method actually used (``'svd'``, ``'snapshots'`` or ``'randomized'``).
+    sketch_dtype : str or None
+        ``method='randomized'``: precision of the first subspace iteration that was kept,
+        ``'float32'`` or ``'float64'``; None for the exact methods.
     """
 
     def __init__(self, snapshots: Any, *, rank: int | None = None, energy: float | None = None,
                  weights: Any = None, subtract_mean: bool = True, method: str = "auto",
-                 seed: int = 0) -> None:
+                 seed: int = 0, mixed_precision: bool = True) -> None:
         q = as_finite_array(snapshots, "snapshots", ndim=2)
         n, m = q.shape
         if n == 0 or m == 0:
@@ -218,13 +240,16 @@ class POD(_PODBasis):
                 method = "randomized"
             else:
                 method = "snapshots" if n > 4 * m else "svd"
+        if not isinstance(mixed_precision, (bool, np.bool_)):
+            raise TypeError(f"mixed_precision must be a bool, got {type(mixed_precision).__name__}")
         self.method = method
         self.weights = w
         self.mean = q.mean(axis=1) if subtract_mean else np.zeros(n)
+        self.sketch_dtype: str | None = None
 
         if method == "randomized":
             assert rank is not None
-            self._randomized(q, rank, seed)
+            self._randomized(q, rank, seed, bool(mixed_precision))
             return
         if method == "svd":
             x = q - self.mean[:, None]
@@ -286,45 +311,74 @@ class POD(_PODBasis):
             modes = _w_orthonormalize(modes, w)
         self.modes = modes
 
-    def _randomized(self, q: np.ndarray, rank: int, seed: int) -> None:
+    def _randomized(self, q: np.ndarray, rank: int, seed: int, mixed: bool) -> None:
         """Leading ``rank`` modes by randomized subspace iteration (see ``method``)."""
         n, m = q.shape
         w = self.weights
         sw = None if w is None else np.sqrt(w)
         ell = min(rank + _rand_oversampling(rank), m, n)
         rng = np.random.default_rng(seed)
-        z = scipy.linalg.qr(rng.standard_normal((m, ell)), mode="economic",
-                            check_finite=False)[0]
+        z0 = scipy.linalg.qr(rng.standard_normal((m, ell)), mode="economic",
+                             check_finite=False)[0]
         # Small row blocks (~8 MB) stay in cache between the two products that use them,
-        # so each iteration reads the data from memory once; one reused buffer avoids
-        # page-faulting a fresh block every time.
+        # so each iteration reads the data from memory once; one reused buffer per
+        # precision avoids page-faulting a fresh block every time.
         step = max(1, _RAND_BLOCK_BYTES // (8 * m))
-        buf = np.empty((min(step, n), m))
+        bufs = {np.dtype(np.float64): np.empty((min(step, n), m))}
+        if mixed:
+            bufs[np.dtype(np.float32)] = np.empty((min(step, n), m), dtype=np.float32)
+        sws = {dt: None if sw is None else sw.astype(dt) for dt in bufs}
 
-        def block(start: int) -> np.ndarray:
+        def block(start: int, dtype: np.dtype) -> np.ndarray:
             stop = min(n, start + step)
-            xb = buf[: stop - start]
-            # subtract the mean block by block, never Q z - mean (1^T z), which cancels
-            # catastrophically when the mean flow dominates the fluctuations
-            np.subtract(q[start:stop], self.mean[start:stop, None], out=xb)
+            xb = bufs[dtype][: stop - start]
+            # subtract the mean block by block, in float64 even for a float32 block, never
+            # Q z - mean (1^T z), which cancels catastrophically when the mean flow
+            # dominates the fluctuations
+            np.subtract(q[start:stop], self.mean[start:stop, None], out=xb,
+                        casting="same_kind")
             if sw is not None:
-                xb *= sw[start:stop, None]
+                xb *= sws[dtype][start:stop, None]
             return xb
 
-        for _ in range(_RAND_POWER_ITERS):
-            kz_t = np.zeros((ell, m))  # (K z)^T = (X^T X z)^T in one pass over the data
+        def apply_k(z: np.ndarray, dtype: np.dtype) -> np.ndarray:
+            """``(K z)^T = (X^T X z)^T`` in one pass over the data, accumulated in ``dtype``."""
+            kz_t = np.zeros((z.shape[1], m), dtype=dtype)
+            zd = z.astype(dtype, copy=False)
             for start in range(0, n, step):
-                xb = block(start)
-                kz_t += (xb @ z).T @ xb
-            # re-orthonormalise every iteration: each application of K multiplies the
-            # condition number of the basis by about (s_0 / s_l)^2
-            z = scipy.linalg.qr(kz_t.T, mode="economic", check_finite=False)[0]
+                xb = block(start, dtype)
+                kz_t += (xb @ zd).T @ xb
+            return kz_t.astype(np.float64, copy=False)
+
+        def iterate(first_dtype: np.dtype) -> tuple[np.ndarray, np.ndarray]:
+            z, kz_t = z0, None
+            for it in range(_RAND_POWER_ITERS):
+                kz_t = apply_k(z, first_dtype if it == 0 else np.dtype(np.float64))
+                if it < _RAND_POWER_ITERS - 1:
+                    # re-orthonormalise every iteration: each application of K multiplies
+                    # the condition number of the basis by about (s_0 / s_l)^2
+                    z = scipy.linalg.qr(kz_t.T, mode="economic", check_finite=False)[0]
+            return z, kz_t
+
+        f64, f32 = np.dtype(np.float64), np.dtype(np.float32)
+        self.sketch_dtype = "float64"
+        if mixed and _RAND_POWER_ITERS >= 2:
+            z_prev, kz_t = iterate(f32)
+            # Ritz values of the float32-made iterate z_prev: z^T K z, from K z at no cost
+            ritz = scipy.linalg.eigvalsh(0.5 * (kz_t @ z_prev + (kz_t @ z_prev).T),
+                                         check_finite=False)
+            lam0, lam_last = ritz[-1], ritz[0]
+            if lam0 > 0 and _U32 * lam0 <= _MIXED_MAX_FRACTION * lam_last:
+                self.sketch_dtype = "float32"
+        if self.sketch_dtype == "float64":
+            z_prev, kz_t = iterate(f64)
+        z = scipy.linalg.qr(kz_t.T, mode="economic", check_finite=False)[0]
         # Rayleigh-Ritz on span(z): Y = X z, eigen-decomposition of Y^T Y = z^T K z; the
         # same pass gives the exact total energy ||X||_F^2.
         y = np.empty((n, ell))
         total = 0.0
         for start in range(0, n, step):
-            xb = block(start)
+            xb = block(start, f64)
             total += float(np.vdot(xb, xb))
             y[start:start + xb.shape[0]] = xb @ z
         lam, psi = scipy.linalg.eigh(y.T @ y, check_finite=False)

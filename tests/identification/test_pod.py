@@ -224,6 +224,10 @@ def test_randomized_agrees_with_exact_svd(rng, weighted):
     ex = POD(q, rank=r, weights=w, method="svd")
     ra = POD(q, rank=r, weights=w, method="randomized", seed=1)
     assert ra.method == "randomized"
+    # s_19 / s_0 = 0.8^19 = 0.014: the float32 first iteration passes its check
+    # (u32 (s_0 / s_19)^2 = 3e-4 <= 0.1), and the bounds below are those of float64
+    assert ra.sketch_dtype == "float32"
+    assert ex.sketch_dtype is None
     se = ex.singular_values
     # Subspace iteration with l = 2 r = 20 vectors and 2 applications of Q^T W Q before
     # Rayleigh-Ritz: the Ritz vector of mode j is off by an angle ~ (s_l / s_j)^4 and its
@@ -251,6 +255,44 @@ def test_randomized_agrees_with_exact_svd(rng, weighted):
     x = q[:, :7]
     np.testing.assert_allclose(ra.reconstruct(ra.project(x)), ex.reconstruct(ex.project(x)),
                                atol=1e-7)
+
+
+def steep_then_flat(rng, n, m):
+    """Singular values falling 5 decades over 50 modes, then 0.97 per mode: the float32
+    first iteration would add an error ~u32 (s_0 / s_l)^2 = 1e3 times the float64 one."""
+    s = np.concatenate([np.logspace(0, -5, 50), 1e-5 * 0.97 ** np.arange(150)])
+    phi = np.linalg.qr(rng.standard_normal((n, 200)))[0]
+    psi = np.linalg.qr(rng.standard_normal((m, 200)))[0]
+    return (phi * s) @ psi.T + 3.0
+
+
+def test_mixed_precision_falls_back_to_float64_when_it_would_cost_accuracy(rng):
+    q = steep_then_flat(rng, 3000, 600)
+    mixed = POD(q, rank=40, method="randomized")
+    exact = POD(q, rank=40, method="randomized", mixed_precision=False)
+    assert mixed.sketch_dtype == "float64" and exact.sketch_dtype == "float64"
+    np.testing.assert_array_equal(mixed.modes, exact.modes)
+    np.testing.assert_array_equal(mixed.singular_values, exact.singular_values)
+    # and the float64 result is the accurate one: against the exact SVD
+    se = POD(q, rank=40, method="svd").singular_values
+    np.testing.assert_allclose(mixed.singular_values, se[:40], rtol=1e-9)
+
+
+def test_mixed_precision_matches_float64_accuracy(rng):
+    n, m, r = 3000, 600, 15
+    q = low_rank_plus_noise(rng, n, m)
+    mixed = POD(q, rank=r, method="randomized", seed=2)
+    exact = POD(q, rank=r, method="randomized", seed=2, mixed_precision=False)
+    ref = POD(q, rank=r, method="svd")
+    assert mixed.sketch_dtype == "float32"
+    err_mixed = np.abs(mixed.singular_values / ref.singular_values[:r] - 1)
+    err_exact = np.abs(exact.singular_values / ref.singular_values[:r] - 1)
+    assert np.all(err_mixed <= 1.1 * err_exact + 1e-13)
+    d_mixed = np.linalg.norm(aligned(mixed.modes, ref.modes[:, :r]) - ref.modes[:, :r], axis=0)
+    d_exact = np.linalg.norm(aligned(exact.modes, ref.modes[:, :r]) - ref.modes[:, :r], axis=0)
+    assert np.all(d_mixed <= 1.1 * d_exact + 1e-10)
+    with pytest.raises(TypeError, match="mixed_precision"):
+        POD(q, rank=r, method="randomized", mixed_precision="yes")
 
 
 def test_randomized_with_dominant_mean(rng):
