@@ -1,5 +1,6 @@
 """Controller design: ERA+systune-style baselines, the H2-optimal bound, gradient design
-through differentiable ROMs, neural policies and sensor placement.
+through differentiable ROMs, neural policies, sensor placement, the adaptive ROM-based RL
+loop, and (in :mod:`flowctl.design.drl`) the model-free TD3/SAC baselines.
 """
 
 from __future__ import annotations
@@ -21,6 +22,15 @@ _LAZY = {
     "MLPPolicy": "flowctl.design.policies",
     "TorchDiscreteController": "flowctl.design.policies",
     "optimize_sensor_and_controller": "flowctl.design.sensor_placement",
+    # the adaptive ROM-based RL loop (seed section 2.3) and its stabilized variant
+    "adaptive_loop": "flowctl.design.adaptive",
+    "Deployment": "flowctl.design.adaptive",
+    "StabilizedTraining": "flowctl.design.adaptive",
+    "EpisodeRecord": "flowctl.design.adaptive",
+    "AdaptiveResult": "flowctl.design.adaptive",
+    "select_datasets": "flowctl.design.adaptive",
+    "repulsive_penalty": "flowctl.design.adaptive",
+    "sampling_grid": "flowctl.design.adaptive",
 }
 
 __getattr__, __dir__, __all__ = attach(__name__, _LAZY)

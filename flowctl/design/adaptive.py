@@ -1,0 +1,983 @@
+"""The seed's adaptive ROM-based reinforcement learning loop (section 2.3, section 4.2, appendix).
+
+One episode ``k`` of :func:`adaptive_loop`, in the order of the project's contract
+(docs/adaptive-api.md), which is the seed's pseudo-code with the initial data ``D_0`` given:
+
+(c) **ROM update**: only the NODE term ``F_omega`` of the model is trained (``A``, ``B`` stay
+    frozen, the model's own :meth:`~flowctl.node.ResidualStateSpace.fit`) on at most six
+    datasets (:func:`select_datasets`), in open-loop or closed-loop mode;
+(d) **policy update**: Adam on ``J_ROM`` through differentiable closed-loop rollouts of the
+    ROM (:func:`flowctl.design.optimize`), warm-started;
+(e) **deployment** of a frozen copy of the policy in the environment (``deploy``), which
+    returns the new dataset and ``J_FOM``;
+(b) **aggregation** of the dataset.
+
+The best stable episode's policy is returned. With :class:`StabilizedTraining` the seed's
+appendix "Stabilized adaptive ROM-based RL training" is active: dangerous datasets are left
+out of the ROM update, the policy restarts from the most recent stable one, and a Gaussian
+repulsion from the dangerous policies (:func:`repulsive_penalty`) is added to ``J_ROM``.
+
+This module knows no flow: the environment is the ``deploy`` callable.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import hashlib
+import math
+import os
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from flowctl._validation import SimulationDiverged, as_finite_array, nonneg_int, positive
+from flowctl.design.optimize import optimize
+from flowctl.node import ResidualStateSpace, Trajectory
+from flowctl.runstore import RunStore, config_key
+
+__all__ = [
+    "AdaptiveResult",
+    "Deployment",
+    "EpisodeRecord",
+    "StabilizedTraining",
+    "adaptive_loop",
+    "repulsive_penalty",
+    "sampling_grid",
+    "select_datasets",
+]
+
+_MODES = ("open_loop", "closed_loop", "mixed")
+_STORE_FORMAT = 1
+# Largest sampling set of the repulsion: the policy is evaluated on all of it at every step.
+_MAX_GRID_POINTS = 10**6
+
+
+# --------------------------------------------------------------------------------------------
+# data containers
+# --------------------------------------------------------------------------------------------
+@dataclass
+class Deployment:
+    """What one run of a policy in the environment ("CFD") returns.
+
+    Parameters
+    ----------
+    trajectory : flowctl.node.Trajectory or None
+        The recorded run: ``t`` (N,) sample times, ``q`` (N, r) reduced state, ``a`` (N, m)
+        actuation, ``t_on`` the switch-on time of the policy. ``None`` only for a failed run
+        (``stable=False``), e.g. one that raised
+        :class:`~flowctl._validation.SimulationDiverged`. For an initial dataset produced by a
+        static gain, ``trajectory.policy`` may hold the gain matrix (m, n_fb), ``a = K y_fb``;
+        it is then used in closed-loop ROM training.
+    metric : float
+        ``J_FOM``, lower is better (cylinder: mean ``C_D / C_D0``); ``inf`` for a failed run.
+    stable : bool
+        False when the run diverged or is unusable; such a dataset never enters the ROM
+        training and its episode is never the best one.
+    info : dict
+        JSON-able extras (drag reduction, wall time, ...).
+    """
+
+    trajectory: Trajectory | None
+    metric: float
+    stable: bool = True
+    info: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.trajectory is not None and not isinstance(self.trajectory, Trajectory):
+            raise TypeError("trajectory must be a flowctl.node.Trajectory or None, got "
+                            f"{type(self.trajectory).__name__}")
+        try:
+            self.metric = float(self.metric)
+        except (TypeError, ValueError) as exc:
+            raise TypeError(f"metric must be a real number, got {type(self.metric).__name__}"
+                            ) from exc
+        self.stable = bool(self.stable)
+        if not isinstance(self.info, dict):
+            raise TypeError(f"info must be a dict, got {type(self.info).__name__}")
+
+
+DeployFn = Callable[[torch.nn.Module | None, int], Deployment]
+
+
+@dataclass
+class StabilizedTraining:
+    """Settings of the seed's stabilized training (appendix "Stabilized adaptive ROM-based RL").
+
+    A dataset of an episode is *dangerous* when its run was unstable or its improvement
+    ``1 - metric / metric_ref`` is below ``gamma_crit`` (``metric_ref``: the metric of the first
+    initial dataset, the uncontrolled run; seed: 5 %, the opposition controller's drag
+    reduction). The initial datasets ``D_0`` are never dangerous: they are the given design
+    basis (the uncontrolled run has improvement 0 by definition). Dangerous datasets are left
+    out of the ROM update and replaced by the most recent good ones; the policy update starts
+    from the most recent non-dangerous episode's policy; ``J_ROM`` gets the repulsion
+    ``sum_j lambda_rep exp(-(d_j / tau)^2)`` (:func:`repulsive_penalty`) from every dangerous
+    policy ``j``, ``d_j`` the mean squared policy difference over a uniform grid spanning the
+    feedback range of the good datasets (:func:`sampling_grid`).
+
+    Parameters
+    ----------
+    gamma_crit : float
+        Critical improvement (fraction, e.g. 0.05 = 5 %), ``< 1``.
+    lambda_rep : float
+        Repulsion magnitude (units of ``J_ROM``), ``>= 0``.
+    tau : float
+        Length scale of ``d`` (units of actuation squared), ``> 0``.
+    grid : int
+        Points per feedback dimension of the sampling set ``X`` (``grid ** n_fb`` points),
+        ``>= 2``.
+    """
+
+    gamma_crit: float = 0.05
+    lambda_rep: float = 1.0
+    tau: float = 0.1
+    grid: int = 21
+
+    def __post_init__(self) -> None:
+        g = float(self.gamma_crit)
+        if not math.isfinite(g) or g >= 1.0:
+            raise ValueError(f"gamma_crit must be finite and < 1, got {self.gamma_crit!r}")
+        self.gamma_crit = g
+        self.lambda_rep = positive(self.lambda_rep, "lambda_rep", strict=False)
+        self.tau = positive(self.tau, "tau")
+        self.grid = nonneg_int(self.grid, "grid", minimum=2)
+
+    def is_dangerous(self, metric: float, metric_ref: float, stable: bool = True) -> bool:
+        """Whether a dataset with this metric is dangerous.
+
+        Parameters
+        ----------
+        metric : float
+            ``J_FOM`` of the dataset (lower is better).
+        metric_ref : float
+            ``J_FOM`` of the uncontrolled reference run, ``> 0``.
+        stable : bool
+            Whether the run was stable (an unstable run is always dangerous).
+
+        Returns
+        -------
+        bool
+            ``not stable`` or ``1 - metric / metric_ref < gamma_crit`` (non-finite metrics are
+            dangerous).
+        """
+        if not stable or not math.isfinite(metric):
+            return True
+        return bool(1.0 - metric / metric_ref < self.gamma_crit)
+
+
+@dataclass
+class EpisodeRecord:
+    """Record of one episode of :func:`adaptive_loop`.
+
+    Attributes
+    ----------
+    index : int
+        Episode number, 0-based.
+    mode : str
+        ROM-training mode used before this deployment, ``'open_loop'`` or ``'closed_loop'``.
+    metric : float
+        ``J_FOM`` of the deployment (``inf`` when unstable).
+    stable : bool
+        Whether the deployment was stable.
+    dangerous : bool
+        Unstable, or (stabilized training) improvement below ``gamma_crit``.
+    rom_loss : list of float
+        Epoch losses of the ROM update (:attr:`flowctl.node.FitHistory.loss`); empty when the
+        update diverged (the model was then left as before).
+    policy_loss : list of float
+        ``J_ROM`` (plus repulsion) at every policy-update step
+        (:attr:`flowctl.design.OptimizeResult.history`, NaN for diverged evaluations).
+    policy_state : dict of str to torch.Tensor
+        ``state_dict`` of the deployed policy.
+    datasets : list of int
+        Indices into :attr:`AdaptiveResult.datasets` used for the ROM update.
+    info : dict
+        JSON-able extras: the deployment's ``info`` under ``'deploy'``, stopping reasons,
+        the episode the policy update started from (``'policy_init'``, None = ``theta_0``),
+        the number of dangerous policies repelled (``'n_repelled'``), the seconds of the
+        two updates (``'rom_wall_time'``, ``'policy_wall_time'``; process CPU seconds
+        ``'rom_cpu_time'``, ``'policy_cpu_time'``), errors
+        (``'rom_update_error'``, ``'policy_update_error'``).
+    wall_time : float
+        Seconds spent in the episode (ROM update, policy update and deployment).
+    model_state : dict of str to torch.Tensor
+        ``state_dict`` of the model after this episode's ROM update (the ROM the policy was
+        optimised on).
+    """
+
+    index: int
+    mode: str
+    metric: float
+    stable: bool
+    dangerous: bool
+    rom_loss: list[float]
+    policy_loss: list[float]
+    policy_state: dict
+    datasets: list[int]
+    info: dict
+    wall_time: float
+    model_state: dict = field(default_factory=dict)
+
+
+@dataclass
+class AdaptiveResult:
+    """Outcome of :func:`adaptive_loop`.
+
+    Attributes
+    ----------
+    episodes : list of EpisodeRecord
+        One per episode run (fewer than requested when ``stop_converged`` stopped the loop).
+    datasets : list of Deployment
+        The initial data first, then one deployment per episode.
+    best : EpisodeRecord or None
+        The stable episode with the lowest metric (the earliest among equal ones); ``None`` if
+        no episode was stable.
+    model : flowctl.node.ResidualStateSpace
+        The model after the last episode's ROM update (the object passed in).
+    policy : torch.nn.Module
+        The policy object passed in, holding the best episode's parameters (the initial ones
+        when no episode was stable).
+    """
+
+    episodes: list[EpisodeRecord]
+    datasets: list[Deployment]
+    best: EpisodeRecord | None
+    model: ResidualStateSpace
+    policy: torch.nn.Module
+
+
+# --------------------------------------------------------------------------------------------
+# small pure helpers
+# --------------------------------------------------------------------------------------------
+def select_datasets(metrics: Sequence[float], *, stable: Sequence[bool] | None = None,
+                    dangerous: Sequence[bool] | None = None, max_datasets: int = 6,
+                    reference: int = 0) -> list[int]:
+    """Choose the datasets of one ROM update (seed, section 4.2 and stabilized appendix).
+
+    The seed's rule: "at most six subsets, consisting of the uncontrolled dataset, the dataset
+    obtained from the previous episode, and the four datasets that achieved the best control
+    performance". Datasets that are unstable (always) or dangerous (stabilized training) are
+    excluded; an excluded previous dataset is replaced by the most recent eligible one, and
+    the best ones are drawn from the eligible datasets only. The reference is always used.
+
+    Parameters
+    ----------
+    metrics : sequence of float, length n
+        ``J_FOM`` of every dataset collected so far, in collection order (lower is better;
+        the last one is the previous episode's).
+    stable : sequence of bool, length n, optional
+        Stability of each run (default all stable).
+    dangerous : sequence of bool, length n, optional
+        Dangerous flags (stabilized training; default none).
+    max_datasets : int
+        Largest number of datasets, ``>= 1`` (seed: 6).
+    reference : int
+        Index of the uncontrolled dataset (default 0), always selected.
+
+    Returns
+    -------
+    list of int
+        Distinct selected indices, ascending, at most ``max_datasets`` of them.
+    """
+    m = np.asarray(metrics, dtype=float)
+    if m.ndim != 1 or m.size == 0:
+        raise ValueError(f"metrics must be a non-empty 1-D sequence, got shape {m.shape}")
+    n = m.size
+    max_datasets = nonneg_int(max_datasets, "max_datasets", minimum=1)
+    reference = nonneg_int(reference, "reference")
+    if reference >= n:
+        raise ValueError(f"reference must be < len(metrics) = {n}, got {reference}")
+
+    def flags(value: Sequence[bool] | None, name: str, default: bool) -> np.ndarray:
+        if value is None:
+            return np.full(n, default)
+        arr = np.asarray(value, dtype=bool)
+        if arr.shape != (n,):
+            raise ValueError(f"{name} must have length len(metrics) = {n}, got {arr.shape}")
+        return arr
+
+    ok = flags(stable, "stable", True) & ~flags(dangerous, "dangerous", False) & np.isfinite(m)
+    chosen = [reference]
+    # previous episode's dataset, else the most recent eligible one
+    for i in range(n - 1, -1, -1):
+        if len(chosen) >= max_datasets:
+            break
+        if ok[i] and i not in chosen:
+            chosen.append(i)
+            break
+    # then the best by metric (ties: the more recent first)
+    order = sorted((i for i in range(n) if ok[i] and i not in chosen), key=lambda i: (m[i], -i))
+    chosen += order[: max(0, max_datasets - len(chosen))]
+    return sorted(chosen)
+
+
+def sampling_grid(trajectories: Sequence[Trajectory], feedback: Any, grid: int = 21
+                  ) -> np.ndarray:
+    """The seed's sampling set ``X``: a uniform grid over the range of the feedback features.
+
+    Parameters
+    ----------
+    trajectories : sequence of Trajectory
+        The stable datasets; their states ``q`` (N_i, r) give the features
+        ``y_fb = feedback @ q`` (n_fb per sample).
+    feedback : array_like, shape (n_fb, r)
+        Feedback map ``C_fb``.
+    grid : int
+        Points per feature dimension, ``>= 2``; at most 10**6 points in all.
+
+    Returns
+    -------
+    numpy.ndarray, shape (grid ** n_fb, n_fb)
+        The tensor grid of ``numpy.linspace(y_min_i, y_max_i, grid)`` over every feature
+        ``i`` (first feature varying slowest).
+    """
+    fb = as_finite_array(feedback, "feedback", ndim=2)
+    grid = nonneg_int(grid, "grid", minimum=2)
+    if not trajectories:
+        raise ValueError("trajectories must not be empty")
+    lo = np.full(fb.shape[0], np.inf)
+    hi = np.full(fb.shape[0], -np.inf)
+    for i, tr in enumerate(trajectories):
+        q = as_finite_array(tr.q, f"trajectories[{i}].q", ndim=2)
+        if q.shape[1] != fb.shape[1]:
+            raise ValueError(f"trajectories[{i}].q must have {fb.shape[1]} columns "
+                             f"(feedback is {fb.shape}), got {q.shape}")
+        y = q @ fb.T
+        lo = np.minimum(lo, y.min(0))
+        hi = np.maximum(hi, y.max(0))
+    if grid ** fb.shape[0] > _MAX_GRID_POINTS:
+        raise ValueError(f"grid = {grid} gives {grid} ** {fb.shape[0]} sampling points, more "
+                         f"than {_MAX_GRID_POINTS}: lower grid")
+    axes = [np.linspace(a, b, grid) for a, b in zip(lo, hi)]
+    return np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, fb.shape[0])
+
+
+def repulsive_penalty(policy: Callable[[torch.Tensor], torch.Tensor], bad_outputs: Any,
+                      X: Any, *, lambda_rep: float = 1.0, tau: float = 0.1) -> torch.Tensor:
+    """Gaussian repulsion from dangerous policies (seed, stabilized-training appendix).
+
+    ``P(theta) = sum_j lambda_rep exp(-(d_j / tau)^2)`` with
+    ``d_j = (1/|X|) sum_{x in X} ||pi_theta(x) - pi_bad_j(x)||^2``.
+
+    Parameters
+    ----------
+    policy : callable or torch.nn.Module
+        ``pi_theta``: maps ``X`` (P, n_fb) to actuations (P, m) (or (P,) when m == 1),
+        differentiable.
+    bad_outputs : array_like or torch.Tensor, shape (J, P, m) or (J, P)
+        The dangerous policies evaluated on ``X`` (constant: evaluate them once).
+    X : array_like or torch.Tensor, shape (P, n_fb)
+        Sampling points (see :func:`sampling_grid`).
+    lambda_rep : float
+        Repulsion magnitude, ``>= 0``.
+    tau : float
+        Length scale of ``d``, ``> 0``.
+
+    Returns
+    -------
+    torch.Tensor
+        Scalar penalty (0 when ``J = 0``), differentiable w.r.t. the policy's parameters.
+    """
+    lambda_rep = positive(lambda_rep, "lambda_rep", strict=False)
+    tau = positive(tau, "tau")
+    dtype = _module_dtype(policy)
+    Xt = torch.as_tensor(X, dtype=dtype)
+    if Xt.ndim != 2:
+        raise ValueError(f"X must have shape (P, n_fb), got {tuple(Xt.shape)}")
+    bad = torch.as_tensor(bad_outputs, dtype=dtype)
+    if bad.ndim == 2:
+        bad = bad.unsqueeze(-1)
+    if bad.ndim != 3 or bad.shape[1] != Xt.shape[0]:
+        raise ValueError(f"bad_outputs must have shape (J, {Xt.shape[0]}, m), "
+                         f"got {tuple(bad.shape)}")
+    if bad.shape[0] == 0:
+        return torch.zeros((), dtype=dtype)
+    out = policy(Xt)
+    out = out.unsqueeze(-1) if out.ndim == 1 else out
+    if out.shape != bad.shape[1:]:
+        raise ValueError(f"policy(X) has shape {tuple(out.shape)}, bad_outputs imply "
+                         f"{tuple(bad.shape[1:])}")
+    d = ((out.unsqueeze(0) - bad) ** 2).sum(-1).mean(-1)  # (J,)
+    return lambda_rep * torch.exp(-((d / tau) ** 2)).sum()
+
+
+# --------------------------------------------------------------------------------------------
+# internals
+# --------------------------------------------------------------------------------------------
+def _module_dtype(policy: Any) -> torch.dtype:
+    if isinstance(policy, torch.nn.Module):
+        p = next(iter(policy.parameters()), None)
+        if p is not None:
+            return p.dtype
+    return torch.float64
+
+
+def _state_copy(module: torch.nn.Module) -> dict[str, torch.Tensor]:
+    return {k: v.detach().clone() for k, v in module.state_dict().items()}
+
+
+def _frozen_copy(policy: torch.nn.Module, state: dict[str, torch.Tensor] | None = None
+                 ) -> torch.nn.Module:
+    pc = copy.deepcopy(policy)
+    if state is not None:
+        pc.load_state_dict(state)
+    for p in pc.parameters():
+        p.requires_grad_(False)
+    return pc.eval()
+
+
+def _fingerprint(*modules: torch.nn.Module) -> str:
+    h = hashlib.sha256()
+    for mod in modules:
+        for k, v in mod.state_dict().items():
+            h.update(k.encode())
+            h.update(np.ascontiguousarray(v.detach().cpu().numpy()).tobytes())
+    return h.hexdigest()[:16]
+
+
+def _data_fingerprint(data: Sequence[Deployment]) -> str:
+    h = hashlib.sha256()
+    for d in data:
+        h.update(repr((d.metric, d.stable)).encode())
+        tr = d.trajectory
+        if tr is not None:
+            for arr in (tr.t, tr.q, tr.a):
+                if arr is not None:
+                    h.update(np.ascontiguousarray(np.asarray(arr, dtype=float)).tobytes())
+            h.update(repr(tr.t_on).encode())
+            if tr.policy is not None and not callable(tr.policy):
+                h.update(np.ascontiguousarray(np.asarray(tr.policy, dtype=float)).tobytes())
+    return h.hexdigest()[:16]
+
+
+def _budget_pair(value: Any, name: str) -> tuple[int, int]:
+    if isinstance(value, (int, np.integer)) and not isinstance(value, bool):
+        value = (value, value)
+    if not isinstance(value, (tuple, list)) or len(value) != 2:
+        raise TypeError(f"{name} must be a pair (first episode, later episodes) of ints, "
+                        f"got {value!r}")
+    return (nonneg_int(value[0], f"{name}[0]", minimum=1),
+            nonneg_int(value[1], f"{name}[1]", minimum=1))
+
+
+def _training_trajectory(dep: Deployment, policy: Any, m: int, n_fb: int, mode: str
+                         ) -> Trajectory:
+    """The dataset as a training trajectory; in closed loop with the policy that produced it.
+
+    A dataset without a policy (the uncontrolled run) is driven by its recorded actuation over
+    the whole rollout in closed-loop mode: a zero gain switched on after the last sample.
+    """
+    tr = dep.trajectory
+    if mode == "open_loop":
+        return dataclasses.replace(tr, policy=None)
+    pol = policy if policy is not None else tr.policy
+    if pol is None:
+        t = np.asarray(tr.t, dtype=float)
+        return dataclasses.replace(tr, policy=np.zeros((m, n_fb)),
+                                   t_on=float(t[-1] + (t[-1] - t[0])))
+    return dataclasses.replace(tr, policy=pol)
+
+
+class _RolloutGroups:
+    """Policy-update rollouts stacked by time grid: one batched closed-loop simulation each."""
+
+    def __init__(self, rollouts: Sequence[Trajectory], model: ResidualStateSpace) -> None:
+        groups: dict[Any, list[tuple[np.ndarray, np.ndarray | None]]] = {}
+        grids: dict[Any, tuple[np.ndarray, float | None]] = {}
+        for i, tr in enumerate(rollouts):
+            if not isinstance(tr, Trajectory):
+                raise TypeError(f"rollouts[{i}] must be a Trajectory, got {type(tr).__name__}")
+            t = as_finite_array(tr.t, f"rollouts[{i}].t", ndim=1)
+            q = as_finite_array(tr.q, f"rollouts[{i}].q", ndim=(1, 2))
+            q0 = q[0] if q.ndim == 2 else q
+            if q0.shape != (model.r,):
+                raise ValueError(f"rollouts[{i}].q must have {model.r} columns, got {q.shape}")
+            a = None
+            if tr.a is not None:
+                a = as_finite_array(tr.a, f"rollouts[{i}].a", ndim=(1, 2)).reshape(t.size, -1)
+                if a.shape[1] != model.m:
+                    raise ValueError(f"rollouts[{i}].a must have shape ({t.size}, {model.m}), "
+                                     f"got {a.shape}")
+            elif tr.t_on is not None and tr.t_on > t[0]:
+                raise ValueError(f"rollouts[{i}].a is required before t_on")
+            key = (t.size, float(t[0]), float(t[-1]), tr.t_on, a is None)
+            groups.setdefault(key, []).append((q0, a))
+            grids[key] = (t, None if tr.t_on is None else float(tr.t_on))
+        if not groups:
+            raise ValueError("rollouts must not be empty")
+        dev = model.A.device
+        self.items = []
+        for key, members in groups.items():
+            t, t_on = grids[key]
+            q0 = torch.tensor(np.stack([mm[0] for mm in members]), dtype=torch.float64,
+                              device=dev)
+            a = None if key[-1] else torch.tensor(np.stack([mm[1] for mm in members]),
+                                                  dtype=torch.float64, device=dev)
+            self.items.append((q0, t, a, t_on))
+
+    def cost(self, model: ResidualStateSpace, policy: torch.nn.Module, feedback: np.ndarray,
+             rom_cost: Callable[..., torch.Tensor]) -> torch.Tensor:
+        total = None
+        for q0, t, a, t_on in self.items:
+            q, act = model.simulate(q0, t, a, policy=policy, feedback=feedback, t_on=t_on,
+                                    return_actuation=True)
+            c = rom_cost(q, act, t)
+            if not isinstance(c, torch.Tensor) or c.numel() != 1:
+                raise TypeError("rom_cost must return a scalar torch.Tensor")
+            total = c.reshape(()) if total is None else total + c.reshape(())
+        return total
+
+
+def _save_episode(store: RunStore, key: str, rec: EpisodeRecord, dep: Deployment) -> None:
+    arrays: dict[str, Any] = {
+        "rom_loss": np.asarray(rec.rom_loss, dtype=float),
+        "policy_loss": np.asarray(rec.policy_loss, dtype=float),
+    }
+    arrays.update({f"policy.{k}": v.cpu().numpy() for k, v in rec.policy_state.items()})
+    arrays.update({f"model.{k}": v.cpu().numpy() for k, v in rec.model_state.items()})
+    tr = dep.trajectory
+    traj_meta = None
+    if tr is not None:
+        arrays["traj.t"] = np.asarray(tr.t, dtype=float)
+        arrays["traj.q"] = np.asarray(tr.q, dtype=float)
+        if tr.a is not None:
+            arrays["traj.a"] = np.asarray(tr.a, dtype=float)
+        traj_meta = {"t_on": tr.t_on}
+    meta = {
+        "format": _STORE_FORMAT, "index": rec.index, "mode": rec.mode, "metric": rec.metric,
+        "stable": rec.stable, "dangerous": rec.dangerous, "datasets": rec.datasets,
+        "info": rec.info, "wall_time": rec.wall_time, "trajectory": traj_meta,
+        "deploy": {"metric": dep.metric, "stable": dep.stable, "info": dep.info},
+    }
+    store.save(f"adaptive_episode_{rec.index:04d}", arrays, meta, key=key)
+
+
+def _load_episode(store: RunStore, k: int) -> tuple[EpisodeRecord, Deployment]:
+    arrays, meta, _ = store.load(f"adaptive_episode_{k:04d}")
+
+    def sub(prefix: str) -> dict[str, torch.Tensor]:
+        return {name[len(prefix):]: torch.from_numpy(np.array(v)) for name, v in arrays.items()
+                if name.startswith(prefix)}
+
+    tr = None
+    if meta["trajectory"] is not None:
+        tr = Trajectory(t=arrays["traj.t"], q=arrays["traj.q"], a=arrays.get("traj.a"),
+                        t_on=meta["trajectory"]["t_on"])
+    dmeta = meta["deploy"]
+    dep = Deployment(tr, float(dmeta["metric"]), bool(dmeta["stable"]), dict(dmeta["info"]))
+    rec = EpisodeRecord(
+        index=int(meta["index"]), mode=str(meta["mode"]), metric=float(meta["metric"]),
+        stable=bool(meta["stable"]), dangerous=bool(meta["dangerous"]),
+        rom_loss=[float(v) for v in arrays["rom_loss"]],
+        policy_loss=[float(v) for v in arrays["policy_loss"]],
+        policy_state=sub("policy."), datasets=[int(i) for i in meta["datasets"]],
+        info=dict(meta["info"]), wall_time=float(meta["wall_time"]),
+        model_state=sub("model."))
+    return rec, dep
+
+
+# --------------------------------------------------------------------------------------------
+# the loop
+# --------------------------------------------------------------------------------------------
+def adaptive_loop(
+    deploy: DeployFn,
+    model: ResidualStateSpace,
+    policy: torch.nn.Module,
+    rom_cost: Callable[[torch.Tensor, torch.Tensor, np.ndarray], torch.Tensor],
+    initial_data: Sequence[Deployment],
+    *,
+    feedback: Any,
+    episodes: int = 6,
+    mode: str = "mixed",
+    open_loop_episodes: int = 2,
+    rom_epochs: tuple[int, int] = (2000, 500),
+    policy_steps: tuple[int, int] = (150, 50),
+    rom_lr: float = 1e-4,
+    policy_lr: float = 1e-3,
+    stop_rel: float | None = 0.15,
+    rom_window: int | None = None,
+    policy_window: int | None = None,
+    max_datasets: int = 6,
+    rollouts: Sequence[Trajectory] | None = None,
+    stabilized: StabilizedTraining | None = None,
+    store: str | os.PathLike | RunStore | None = None,
+    seed: int = 0,
+    progress: bool = False,
+    stop_converged: bool = False,
+    fit_kwargs: dict[str, Any] | None = None,
+    optimize_kwargs: dict[str, Any] | None = None,
+) -> AdaptiveResult:
+    """Run the seed's adaptive ROM-based RL loop (section 2.3; settings of section 4.2).
+
+    Episode ``k``: (c) ROM update of the NODE term on :func:`select_datasets` of the data so
+    far (``rom_epochs[0]`` epochs in episode 0, ``rom_epochs[1]`` later, warm-started),
+    (d) policy update by Adam on ``J_ROM`` through closed-loop ROM rollouts
+    (``policy_steps[0]`` / ``[1]`` steps, warm-started), (e) ``deploy(frozen copy, k)``,
+    (b) aggregation. Both updates stop early by the seed's 15 % rule: after at least ``W``
+    epochs/steps, stop once the loss improved by less than ``stop_rel`` over the last ``W``.
+    A deployment that raises :class:`~flowctl._validation.SimulationDiverged`, returns
+    ``stable=False`` or a non-finite metric is recorded as unstable (metric ``inf``), never
+    used for ROM training and never the best; the loop goes on. A ROM update whose training
+    rollout diverges is undone, a policy update that diverges at its first evaluation is
+    skipped (later divergences halve the step, see :func:`flowctl.design.optimize`); both are
+    noted in the record's ``info``.
+
+    Parameters
+    ----------
+    deploy : callable
+        ``deploy(policy, episode) -> Deployment``: runs a frozen deep copy of the policy
+        (``a = policy(feedback @ q)``) in the environment from ``t_on`` on.
+    model : flowctl.node.ResidualStateSpace
+        The ROM, e.g. a :class:`~flowctl.node.NODEStateSpace` around the OpInf ``A, B``;
+        trained in place (``A, B`` frozen).
+    policy : torch.nn.Module
+        The policy ``pi_theta``: ``y_fb`` (B, n_fb) -> ``a`` (B, m), e.g.
+        :class:`~flowctl.design.MLPPolicy`; trained in place, returned with the best episode's
+        parameters. Its parameters at the call are ``theta_0``; each policy update starts
+        from the previous episode's deployed policy (the seed's warm start, also after an
+        unstable deployment), with ``stabilized`` from the most recent non-dangerous one
+        (``theta_0`` if there is none).
+    rom_cost : callable
+        ``rom_cost(q, a, t) -> scalar tensor``, ``J_ROM`` to minimise, with ``q`` (B, N, r)
+        the ROM states, ``a`` (B, N, m) the applied actuation and ``t`` (N,) the sample times
+        (numpy) of one group of rollouts; summed over groups of different time grids.
+    initial_data : sequence of Deployment
+        ``D_0``, the uncontrolled run first (its metric is the reference of the stabilized
+        rule), e.g. ``[uncontrolled, opposition control]``; every entry needs a trajectory.
+        For closed-loop ROM training the policy of a controlled initial dataset is taken from
+        ``trajectory.policy`` (e.g. the gain matrix (m, n_fb)); one without is driven by its
+        recorded actuation throughout.
+    feedback : array_like, shape (n_fb, r)
+        Feedback map ``C_fb``: ``y_fb = C_fb q`` is the policy input (cylinder:
+        ``[u1 - u2, u3 - u4]``).
+    episodes : int
+        Number of episodes ``K``, ``>= 1``.
+    mode : {'open_loop', 'closed_loop', 'mixed'}
+        ROM-training mode; ``'mixed'``: open loop in the first ``open_loop_episodes``
+        episodes, closed loop after (seed, section 4.2).
+    open_loop_episodes : int
+        See ``mode`` (seed: 2), ``>= 0``.
+    rom_epochs : (int, int)
+        ``M`` in episode 0 and in later ones (seed: 2000, 500).
+    policy_steps : (int, int)
+        ``N`` in episode 0 and in later ones (seed: 150, 50).
+    rom_lr, policy_lr : float
+        Adam learning rates of the two updates (seed: 1e-4 for the ROM).
+    stop_rel : float or None
+        Threshold of the 15 % rule for both updates; ``None``: run the full budgets.
+    rom_window, policy_window : int, optional
+        Windows ``W`` of that rule (epochs, steps). The seed gives none; default a fifth of
+        the episode's budget (400/100 epochs, 30/10 steps at the seed's sizes).
+    max_datasets : int
+        Most datasets in a ROM update (seed: 6 = uncontrolled + previous + best four),
+        ``>= 1``.
+    rollouts : sequence of Trajectory, optional
+        ROM rollouts of the policy update: ``q[0]`` (or ``q`` of shape (r,)) is the initial
+        state, ``t`` (N,) the sample times, ``a`` the actuation before ``t_on``. Default: the
+        trajectory of ``initial_data[0]`` with its ``t_on``.
+    stabilized : StabilizedTraining, optional
+        Switch on the stabilized training (see :class:`StabilizedTraining`).
+    store : path-like or flowctl.runstore.RunStore, optional
+        Run directory: each finished episode is written atomically (policy and model state
+        dicts, trajectory arrays, record as JSON); a rerun with the same store and settings
+        reuses every finished episode without deploying again and gives the same result. A
+        path opens ``RunStore(path, resume=True)``; a ``RunStore`` is used with its own
+        ``resume`` flag. Episodes stored with other settings or initial states are recomputed.
+    seed : int
+        Base seed: episode ``k`` seeds its ROM update and policy update with ``seed + k``.
+    progress : bool
+        Show a tqdm bar over episodes.
+    stop_converged : bool
+        Another reading of the seed's 15 % sentence: also stop the *loop* after an episode
+        (``k >= 1``) in which both the ROM update and the policy update lowered their loss by
+        less than ``stop_rel`` (default False: run all episodes).
+    fit_kwargs : dict, optional
+        Extra keyword arguments of ``model.fit`` (e.g. ``segment``, ``grad_clip``, ``dt``).
+    optimize_kwargs : dict, optional
+        Extra keyword arguments of :func:`flowctl.design.optimize` (e.g. ``max_grad_norm``).
+
+    Returns
+    -------
+    AdaptiveResult
+        Records, all datasets, the best stable episode, the model and the best policy.
+    """
+    # ----- arguments ----------------------------------------------------------------------
+    if not callable(deploy):
+        raise TypeError(f"deploy must be callable, got {type(deploy).__name__}")
+    if not isinstance(model, ResidualStateSpace):
+        raise TypeError(f"model must be a flowctl.node.ResidualStateSpace, got "
+                        f"{type(model).__name__}")
+    if not isinstance(policy, torch.nn.Module):
+        raise TypeError(f"policy must be a torch.nn.Module, got {type(policy).__name__}")
+    if not any(p.requires_grad for p in policy.parameters()):
+        raise ValueError("policy has no trainable parameters")
+    if not callable(rom_cost):
+        raise TypeError(f"rom_cost must be callable, got {type(rom_cost).__name__}")
+    if isinstance(initial_data, Deployment) or not isinstance(initial_data, Sequence) \
+            or not initial_data:
+        raise TypeError("initial_data must be a non-empty sequence of Deployment")
+    for i, d in enumerate(initial_data):
+        if not isinstance(d, Deployment):
+            raise TypeError(f"initial_data[{i}] must be a Deployment, got {type(d).__name__}")
+        if d.trajectory is None:
+            raise ValueError(f"initial_data[{i}] has no trajectory")
+    fb = as_finite_array(feedback, "feedback", ndim=2)
+    if fb.shape[1] != model.r:
+        raise ValueError(f"feedback must have shape (n_fb, {model.r}), got {fb.shape}")
+    n_fb = fb.shape[0]
+    episodes = nonneg_int(episodes, "episodes", minimum=1)
+    if mode not in _MODES:
+        raise ValueError(f"mode must be one of {_MODES}, got {mode!r}")
+    open_loop_episodes = nonneg_int(open_loop_episodes, "open_loop_episodes")
+    rom_epochs = _budget_pair(rom_epochs, "rom_epochs")
+    policy_steps = _budget_pair(policy_steps, "policy_steps")
+    rom_lr = positive(rom_lr, "rom_lr")
+    policy_lr = positive(policy_lr, "policy_lr")
+    if stop_rel is not None:
+        stop_rel = positive(stop_rel, "stop_rel")
+    if rom_window is not None:
+        rom_window = nonneg_int(rom_window, "rom_window", minimum=1)
+    if policy_window is not None:
+        policy_window = nonneg_int(policy_window, "policy_window", minimum=1)
+    max_datasets = nonneg_int(max_datasets, "max_datasets", minimum=1)
+    if stabilized is not None and not isinstance(stabilized, StabilizedTraining):
+        raise TypeError(f"stabilized must be a StabilizedTraining or None, got "
+                        f"{type(stabilized).__name__}")
+    seed = nonneg_int(seed, "seed")
+    fit_kwargs = dict(fit_kwargs or {})
+    optimize_kwargs = dict(optimize_kwargs or {})
+    reserved = {"mode", "epochs", "lr", "feedback", "early_stop", "stop_rel", "seed",
+                "progress", "policy"}
+    if reserved & set(fit_kwargs):
+        raise ValueError(f"fit_kwargs must not set {sorted(reserved & set(fit_kwargs))}")
+    reserved_opt = {"lr", "max_steps", "early_stop", "seed", "progress"}
+    if reserved_opt & set(optimize_kwargs):
+        raise ValueError(f"optimize_kwargs must not set "
+                         f"{sorted(reserved_opt & set(optimize_kwargs))}")
+    metric_ref = initial_data[0].metric
+    if stabilized is not None and not (math.isfinite(metric_ref) and metric_ref > 0):
+        raise ValueError("stabilized training needs a finite metric > 0 of initial_data[0] "
+                         f"(the uncontrolled reference), got {metric_ref}")
+    if rollouts is None:
+        tr0 = initial_data[0].trajectory
+        rollouts = [Trajectory(t=tr0.t, q=tr0.q, a=tr0.a, t_on=tr0.t_on)]
+    groups = _RolloutGroups(rollouts, model)
+    if isinstance(store, (str, os.PathLike)):
+        store = RunStore(store, resume=True)
+    elif store is not None and not isinstance(store, RunStore):
+        raise TypeError(f"store must be a path, a RunStore or None, got {type(store).__name__}")
+
+    # ----- state --------------------------------------------------------------------------
+    theta0 = _state_copy(policy)
+    key = ""
+    if store is not None:
+        key = config_key({
+            "format": _STORE_FORMAT, "mode": mode, "open_loop_episodes": open_loop_episodes,
+            "rom_epochs": rom_epochs, "policy_steps": policy_steps, "rom_lr": rom_lr,
+            "policy_lr": policy_lr, "stop_rel": stop_rel, "rom_window": rom_window,
+            "policy_window": policy_window, "max_datasets": max_datasets,
+            "stabilized": None if stabilized is None else dataclasses.asdict(stabilized),
+            "seed": seed, "feedback": fb.tolist(), "model": type(model).__name__,
+            "policy": type(policy).__name__, "start": _fingerprint(model, policy),
+            "data": _data_fingerprint(initial_data), "fit_kwargs": repr(sorted(
+                fit_kwargs.items())), "optimize_kwargs": repr(sorted(optimize_kwargs.items())),
+            "rollouts": _data_fingerprint([Deployment(tr, 0.0) for tr in rollouts]),
+        })
+    n_init = len(initial_data)
+    datasets: list[Deployment] = list(initial_data)
+    ds_policies: list[Any] = [None] * n_init  # policy that produced each dataset (CL training)
+    records: list[EpisodeRecord] = []
+    resuming = store is not None and store.resume
+
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=episodes, desc="adaptive loop")
+    try:
+        for k in range(episodes):
+            name = f"adaptive_episode_{k:04d}"
+            if resuming and store.has(name, key):
+                rec, dep = _load_episode(store, k)
+                model.load_state_dict(rec.model_state)
+                policy.load_state_dict(rec.policy_state)
+                records.append(rec)
+                datasets.append(dep)
+                ds_policies.append(_frozen_copy(policy, rec.policy_state))
+                store.reused.append(name)
+            else:
+                resuming = False  # later episodes depend on this one: recompute them all
+                rec, dep, pcopy = _episode(
+                    k, deploy=deploy, model=model, policy=policy, rom_cost=rom_cost,
+                    datasets=datasets, ds_policies=ds_policies, records=records,
+                    n_init=n_init, fb=fb, n_fb=n_fb, mode=mode,
+                    open_loop_episodes=open_loop_episodes, rom_epochs=rom_epochs,
+                    policy_steps=policy_steps, rom_lr=rom_lr, policy_lr=policy_lr,
+                    stop_rel=stop_rel, rom_window=rom_window, policy_window=policy_window,
+                    max_datasets=max_datasets, groups=groups, stabilized=stabilized,
+                    metric_ref=metric_ref, theta0=theta0, seed=seed,
+                    fit_kwargs=fit_kwargs, optimize_kwargs=optimize_kwargs)
+                records.append(rec)
+                datasets.append(dep)
+                ds_policies.append(pcopy)
+                if store is not None:
+                    _save_episode(store, key, rec, dep)
+                    store.computed.append(name)
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(metric=f"{rec.metric:.4g}")
+            if stop_converged and k >= 1 and stop_rel is not None \
+                    and _converged(rec, stop_rel):
+                break
+    finally:
+        if bar is not None:
+            bar.close()
+
+    stable_recs = [r for r in records if r.stable and math.isfinite(r.metric)]
+    best = min(stable_recs, key=lambda r: (r.metric, r.index)) if stable_recs else None
+    policy.load_state_dict(best.policy_state if best is not None else theta0)
+    return AdaptiveResult(episodes=records, datasets=datasets, best=best, model=model,
+                          policy=policy)
+
+
+def _relative_drop(history: Sequence[float]) -> float:
+    vals = [v for v in history if math.isfinite(v)]
+    if not vals or vals[0] == 0:
+        return 0.0
+    return (vals[0] - min(vals)) / abs(vals[0])
+
+
+def _converged(rec: EpisodeRecord, stop_rel: float) -> bool:
+    return (_relative_drop(rec.rom_loss) < stop_rel
+            and _relative_drop(rec.policy_loss) < stop_rel)
+
+
+def _episode(k: int, *, deploy: DeployFn, model: ResidualStateSpace, policy: torch.nn.Module,
+             rom_cost: Callable[..., torch.Tensor], datasets: list[Deployment],
+             ds_policies: list[Any], records: list[EpisodeRecord], n_init: int,
+             fb: np.ndarray, n_fb: int, mode: str, open_loop_episodes: int,
+             rom_epochs: tuple[int, int], policy_steps: tuple[int, int], rom_lr: float,
+             policy_lr: float, stop_rel: float | None, rom_window: int | None,
+             policy_window: int | None, max_datasets: int, groups: _RolloutGroups,
+             stabilized: StabilizedTraining | None, metric_ref: float,
+             theta0: dict[str, torch.Tensor], seed: int, fit_kwargs: dict[str, Any],
+             optimize_kwargs: dict[str, Any]
+             ) -> tuple[EpisodeRecord, Deployment, torch.nn.Module]:
+    """One episode: ROM update, policy update, deployment (see :func:`adaptive_loop`)."""
+    t_start = time.perf_counter()
+    info: dict[str, Any] = {}
+    mode_k = mode if mode != "mixed" else ("open_loop" if k < open_loop_episodes
+                                           else "closed_loop")
+    dangerous = [False] * n_init + [r.dangerous for r in records]
+    stable = [d.stable and d.trajectory is not None for d in datasets]
+    sel = select_datasets([d.metric for d in datasets], stable=stable,
+                          dangerous=dangerous if stabilized is not None else None,
+                          max_datasets=max_datasets)
+
+    # policy start: warm start from the previous episode, or (stabilized) from the most
+    # recent episode whose deployment was neither unstable nor dangerous, else theta_0
+    init_from: int | None = records[-1].index if records else None
+    init_state = records[-1].policy_state if records else theta0
+    if stabilized is not None and records:
+        good = [r for r in records if not r.dangerous]
+        init_from = good[-1].index if good else None
+        init_state = good[-1].policy_state if good else theta0
+    policy.load_state_dict(init_state)
+    info["policy_init"] = init_from
+
+    # (c) ROM update on the selected datasets
+    trajs = [_training_trajectory(datasets[i], ds_policies[i], model.m, n_fb, mode_k)
+             for i in sel]
+    epochs = rom_epochs[0] if k == 0 else rom_epochs[1]
+    before = _state_copy(model)
+    rom_loss: list[float] = []
+    t_rom, c_rom = time.perf_counter(), time.process_time()
+    try:
+        hist = model.fit(trajs, mode=mode_k, epochs=epochs, lr=rom_lr, feedback=fb,
+                         early_stop=None if stop_rel is None else
+                         (rom_window or max(1, epochs // 5)),
+                         stop_rel=0.15 if stop_rel is None else stop_rel,
+                         seed=seed + k, **fit_kwargs)
+        rom_loss = list(hist.loss)
+        info["rom_epochs_run"] = hist.epochs_run
+        info["rom_stopped_early"] = hist.stopped_early
+    except SimulationDiverged as exc:
+        model.load_state_dict(before)
+        info["rom_update_error"] = str(exc)
+    info["rom_wall_time"] = time.perf_counter() - t_rom
+    info["rom_cpu_time"] = time.process_time() - c_rom
+    model_state = _state_copy(model)
+
+    # (d) policy update on the ROM (+ repulsion from dangerous policies)
+    penalty: Callable[[], torch.Tensor] | None = None
+    if stabilized is not None and stabilized.lambda_rep > 0:
+        bad_states = [r.policy_state for r in records if r.dangerous]
+        good_trajs = [datasets[i].trajectory for i in range(len(datasets))
+                      if stable[i] and not dangerous[i]]
+        info["n_repelled"] = len(bad_states)
+        if bad_states and good_trajs:
+            X = torch.as_tensor(sampling_grid(good_trajs, fb, stabilized.grid),
+                                dtype=_module_dtype(policy))
+            with torch.no_grad():
+                bad_out = torch.stack([_frozen_copy(policy, s)(X) for s in bad_states])
+
+            def penalty() -> torch.Tensor:
+                return repulsive_penalty(policy, bad_out, X, lambda_rep=stabilized.lambda_rep,
+                                         tau=stabilized.tau)
+
+    def loss_fn() -> torch.Tensor:
+        j = groups.cost(model, policy, fb, rom_cost)
+        return j if penalty is None else j + penalty()
+
+    steps = policy_steps[0] if k == 0 else policy_steps[1]
+    policy_loss: list[float] = []
+    model_grads = [p for p in model.parameters() if p.requires_grad]
+    for p in model_grads:  # the ROM is fixed here: no weight gradients for it
+        p.requires_grad_(False)
+    t_pol, c_pol = time.perf_counter(), time.process_time()
+    try:
+        res = optimize(policy, loss_fn, lr=policy_lr, max_steps=steps,
+                       early_stop=None if stop_rel is None else
+                       ("rel_decrease", stop_rel, policy_window or max(1, steps // 5)),
+                       seed=seed + k, **optimize_kwargs)
+        policy_loss = list(res.history)
+        info["policy_stopped_reason"] = res.stopped_reason
+        info["policy_n_diverged"] = res.n_diverged
+    except SimulationDiverged as exc:
+        policy.load_state_dict(init_state)
+        policy_loss = [math.nan]
+        info["policy_update_error"] = str(exc)
+    finally:
+        for p in model_grads:
+            p.requires_grad_(True)
+    info["policy_wall_time"] = time.perf_counter() - t_pol
+    info["policy_cpu_time"] = time.process_time() - c_pol
+
+    # (e) deployment in the environment
+    policy_state = _state_copy(policy)
+    pcopy = _frozen_copy(policy)
+    try:
+        dep = deploy(copy.deepcopy(pcopy), k)
+        if not isinstance(dep, Deployment):
+            raise TypeError(f"deploy must return a Deployment, got {type(dep).__name__}")
+    except SimulationDiverged as exc:
+        dep = Deployment(None, math.inf, False, {"error": str(exc)})
+    if not dep.stable or not math.isfinite(dep.metric) or dep.trajectory is None:
+        dep = Deployment(dep.trajectory, math.inf, False, dep.info)
+    if dep.stable:
+        # the ROM's closed-loop training needs the deployed policy, not the caller's record
+        dep = dataclasses.replace(dep, trajectory=dataclasses.replace(dep.trajectory,
+                                                                      policy=None))
+    is_dangerous = not dep.stable
+    if stabilized is not None:
+        is_dangerous = stabilized.is_dangerous(dep.metric, metric_ref, dep.stable)
+    info["deploy"] = dep.info
+    rec = EpisodeRecord(index=k, mode=mode_k, metric=dep.metric, stable=dep.stable,
+                        dangerous=is_dangerous, rom_loss=rom_loss, policy_loss=policy_loss,
+                        policy_state=policy_state, datasets=sel, info=info,
+                        wall_time=time.perf_counter() - t_start, model_state=model_state)
+    return rec, dep, pcopy
