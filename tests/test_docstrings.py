@@ -16,7 +16,7 @@ import textwrap
 
 import pytest
 
-PACKAGES = ["flowctl", "flowctl.identification", "flowctl.design"]
+PACKAGES = ["flowctl", "flowctl.identification", "flowctl.design", "flowctl.design.drl"]
 # Framework hooks that are not flowctl API (torch.nn.Module's repr hook).
 EXEMPT_METHODS = {"extra_repr"}
 
