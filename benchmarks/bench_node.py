@@ -7,8 +7,14 @@ learning rate 1e-4. Epochs measured:
 * open loop, batched: the six trajectories stacked in one RK4 rollout, one Adam step, with
   gradients by autograd and by the hand-written discrete adjoint (``method='adjoint'``);
 * open loop, sequential: one rollout and one Adam step per trajectory (the seed's epoch);
-* closed loop, batched: a 2 x 128 tanh policy on the feedback [u1 - u2, u3 - u4] in the loop
-  from t = 30 (the seed's episodes: uncontrolled 0..30, controlled 30..75).
+* closed loop, batched: policies on the feedback [u1 - u2, u3 - u4] in the loop from t = 30
+  (the seed's episodes: uncontrolled 0..30, controlled 30..75): one shared 2 x 128 tanh
+  ``nn.Sequential``, and six different ``MLPPolicy`` instances (2 x 128, one per trajectory,
+  as in the adaptive loop, where each dataset keeps the policy that produced it); gradients
+  by autograd and by the closed-loop discrete adjoint.
+
+``--profile`` adds a torch.profiler table (top operators by self CPU time) of one
+closed-loop epoch with six policies, by autograd and by the adjoint.
 
 The data are synthetic (a stable, lightly damped random linear system driven by random
 actuation, plus a small nonlinearity) since only the cost of an epoch is measured. Prints wall
@@ -30,6 +36,7 @@ import time
 import numpy as np
 import torch
 
+from flowctl.design.policies import MLPPolicy
 from flowctl.node import NODEStateSpace, Trajectory
 
 
@@ -94,17 +101,31 @@ def _time_epochs(model: NODEStateSpace, trajs: list[Trajectory], epochs: int, **
     return f"{statistics.median(wall):6.2f} s (cpu {statistics.median(cpu):5.2f} s)"
 
 
+def _profile(model: NODEStateSpace, trajs: list[Trajectory], fb: np.ndarray) -> None:
+    """Print the top operators (self CPU time) of one closed-loop epoch per method."""
+    from torch.profiler import ProfilerActivity, profile
+
+    for method in ("autograd", "adjoint"):
+        model.fit(trajs, epochs=1, mode="closed_loop", feedback=fb, method=method)
+        with profile(activities=[ProfilerActivity.CPU]) as prof:
+            model.fit(trajs, epochs=1, mode="closed_loop", feedback=fb, method=method)
+        print(f"  profile, closed loop, 6 MLPPolicy, {method}:")
+        print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=14))
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--epochs", type=int, default=3, help="timed epochs per case")
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    ap.add_argument("--profile", action="store_true", help="profile a closed-loop epoch")
+    ap.add_argument("--r", type=int, nargs="+", default=[47, 26], help="state dimensions")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     t = np.arange(751) * 0.1
     print(f"NODE training epoch: 6 trajectories x {t.size} samples (75 time units, dt 0.1), "
           f"MLP 3x128 ReLU, torch {torch.__version__}, {args.threads} thread(s)")
-    for r in (47, 26):
+    for r in args.r:
         rng = np.random.default_rng(r)
         A, B = _system(r, rng)
         truth = NODEStateSpace(A, B, hidden=(16,), k=0.05, seed=1)
@@ -121,7 +142,18 @@ def main(argv: list[str] | None = None) -> None:
                                      torch.nn.Linear(128, 128), torch.nn.Tanh(),
                                      torch.nn.Linear(128, 1), torch.nn.Tanh()).double()
         cl = _time_epochs(model, trajs, args.epochs, mode="closed_loop", policy=policy,
-                          feedback=fb)
+                          feedback=fb, method="autograd")
+        cl_adj = _time_epochs(model, trajs, args.epochs, mode="closed_loop", policy=policy,
+                              feedback=fb, method="adjoint")
+        six = [Trajectory(t=tr.t, q=tr.q, a=tr.a, t_on=30.0,
+                          policy=MLPPolicy(2, 1, hidden=(128, 128), seed=10 + i))
+               for i, tr in enumerate(trajs)]
+        cl6 = _time_epochs(model, six, args.epochs, mode="closed_loop", feedback=fb,
+                           method="autograd")
+        cl6_adj = _time_epochs(model, six, args.epochs, mode="closed_loop", feedback=fb,
+                               method="adjoint")
+        if args.profile:
+            _profile(model, six, fb)
         q0 = torch.tensor(np.stack([tr.q[0] for tr in trajs]))
         a = torch.tensor(np.stack([tr.a for tr in trajs]))
         saved = _saved_bytes(lambda m=model, q0=q0, a=a: m.simulate(q0, t, a=a))
@@ -129,7 +161,10 @@ def main(argv: list[str] | None = None) -> None:
         print(f"      open loop, batched, autograd     {ol}")
         print(f"      open loop, batched, adjoint      {adj}")
         print(f"      open loop, sequential, autograd  {seq}")
-        print(f"      closed loop, batched, autograd   {cl}")
+        print(f"      closed loop, 1 policy, autograd  {cl}")
+        print(f"      closed loop, 1 policy, adjoint   {cl_adj}")
+        print(f"      closed loop, 6 MLPPolicy, autograd {cl6}")
+        print(f"      closed loop, 6 MLPPolicy, adjoint  {cl6_adj}")
         print(f"      autograd saved tensors of one batched rollout: {saved / 2**20:.1f} MiB")
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"  peak RSS {rss:.0f} MiB (at start {rss0:.0f} MiB)")

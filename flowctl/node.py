@@ -17,9 +17,11 @@ model) and *closed loop* (the policy that produced the data is put in the loop,
 discrete-step LSTM and Transformer residual predictors of the seed's appendix live in
 :mod:`flowctl.node_residuals` behind the same interface.
 
-Training cost: trajectories on one time grid are stacked into one batched rollout; in
-open-loop mode the MLP NODE's gradient comes from a hand-written discrete adjoint of RK4
-(identical to autograd's, about 2x cheaper on CPU), otherwise from autograd.
+Training cost: trajectories on one time grid are stacked into one batched rollout; the MLP
+NODE's gradient comes from a hand-written discrete adjoint of RK4 (identical to autograd's
+to round-off, several times cheaper on CPU) in open-loop mode and in closed-loop mode with
+structured policies (gain matrices, Linear/Tanh/ReLU ``nn.Sequential``, ``MLPPolicy``; those
+of one architecture are evaluated together with stacked weights), otherwise from autograd.
 
 Everything runs in float64 torch on the device of the model's buffers (CPU by default).
 """
@@ -157,6 +159,13 @@ class _PolicyBank:
 
     Trajectories sharing one policy object are evaluated in one call; the outputs are put
     back in batch order with an index permutation, which keeps autograd intact.
+
+    When every policy is *structured* (a gain matrix, an ``nn.Linear``, an ``nn.Sequential``
+    of Linear / Tanh / ReLU / Identity layers, or flowctl's ``MLPPolicy``, all float64 and
+    without hooks) the bank also offers :meth:`forward_saved` / :meth:`vjp`: policies of one
+    architecture are evaluated together with their weights stacked into batched matrix
+    products, and the vector-Jacobian product w.r.t. the feedback input is written out by
+    hand. The closed-loop discrete adjoint of :class:`NODEStateSpace` uses them.
     """
 
     def __init__(self, policies: Sequence[Any], m: int, n_fb: int, device: torch.device
@@ -171,12 +180,223 @@ class _PolicyBank:
         self.single = len(self.groups) == 1
         self.inverse = torch.empty_like(order)
         self.inverse[order] = torch.arange(order.numel(), device=device)
+        self._raw = [(p, idx) for p, idx in groups.values()]
+        self._m, self._n_fb, self._device = m, n_fb, device
+        self._n = len(policies)
 
     def __call__(self, y: torch.Tensor) -> torch.Tensor:
         if self.single:
             return self.groups[0][0](y)
         outs = [fn(y[idx]) for fn, idx in self.groups]
         return torch.cat(outs, dim=0)[self.inverse]
+
+    # ----- structured fast path (no autograd) ----------------------------------------------
+    def plan(self) -> _PolicyPlan | None:
+        """Stacked weights of the structured policies, or None if one is not structured.
+
+        Built from the policies' current (detached) parameters, so call it once per epoch.
+        """
+        specs = []
+        gen = torch.Generator(device=self._device).manual_seed(0)
+        y = torch.randn(5, self._n_fb, generator=gen, dtype=_DTYPE, device=self._device)
+        for (p, idx), (fn, _) in zip(self._raw, self.groups):
+            ops = _policy_ops(p, self._m, self._n_fb, self._device)
+            if ops is None:
+                return None
+            # Guard against a recognised class whose forward no longer is what _policy_ops
+            # assumes: the primitive operations must reproduce the policy's own output.
+            with torch.no_grad():
+                ref = fn(y)
+                got = _PolicyPlan([(ops, [0])], 1, self._device).forward_saved(y)[0]
+            if not torch.allclose(got, ref, rtol=1e-12, atol=1e-14):
+                return None
+            specs.append((ops, idx))
+        return _PolicyPlan(specs, self._n, self._device)
+
+
+# ('lin', W (out, in), b (out,) | None), ('scale', s, None), ('tanh', None, None), ...;
+# batched linear layers carry W^T as a fourth entry
+_Op = tuple[Any, ...]
+
+
+class _PolicyPlan:
+    """Policies grouped by architecture with per-trajectory stacked weights (internal).
+
+    Each architecture group evaluates ``h <- W h + b`` as one batched product over its
+    trajectories (one weight matrix per trajectory, duplicates where trajectories share a
+    policy) or as one plain ``addmm`` when the group holds a single policy.
+    """
+
+    def __init__(self, specs: list[tuple[list[_Op], list[int]]], n: int,
+                 device: torch.device) -> None:
+        by_sig: dict[tuple[Any, ...], list[tuple[list[_Op], list[int]]]] = {}
+        for ops, idx in specs:
+            sig = tuple((kind, None if a is None else tuple(a.shape),
+                         None if b is None else tuple(b.shape)) for kind, a, b in ops)
+            by_sig.setdefault(sig, []).append((ops, idx))
+        self.groups: list[tuple[torch.Tensor | None, list[_Op], bool]] = []
+        order: list[int] = []
+        for members in by_sig.values():
+            idx = [i for _, ix in members for i in ix]
+            order += idx
+            batched = len(members) > 1
+            ops_g = members[0][0] if not batched else _stack_ops(members)
+            sel = torch.tensor(idx, device=device)
+            self.groups.append((sel, ops_g, batched))
+        self.identity = len(self.groups) == 1 and order == list(range(n))
+        if self.identity:
+            self.groups = [(None, self.groups[0][1], self.groups[0][2])]
+        perm = torch.tensor(order, device=device)
+        self.inverse = torch.empty_like(perm)
+        self.inverse[perm] = torch.arange(n, device=device)
+
+    def forward_saved(self, y: torch.Tensor) -> tuple[torch.Tensor, list[list[Any]]]:
+        """Actuation ``a`` (B, m) for feedback ``y`` (B, n_fb) and what :meth:`vjp` needs."""
+        outs, saved = [], []
+        for sel, ops, batched in self.groups:
+            h = y if sel is None else y[sel]
+            sv: list[Any] = []
+            for op in ops:
+                kind, a, b = op[:3]
+                if kind == "lin":
+                    if batched:
+                        h3 = h.unsqueeze(1)
+                        h = (torch.bmm(h3, op[3]) if b is None
+                             else torch.baddbmm(b, h3, op[3])).squeeze(1)
+                    else:
+                        h = h @ a.T if b is None else torch.addmm(b, h, a.T)
+                    sv.append(None)
+                elif kind == "scale":
+                    h = h * a
+                    sv.append(None)
+                elif kind == "tanh":
+                    h = torch.tanh(h)
+                    sv.append(h)
+                else:  # relu
+                    h = torch.relu(h)
+                    sv.append(h)
+            outs.append(h)
+            saved.append(sv)
+        out = outs[0] if self.identity else torch.cat(outs, 0)[self.inverse]
+        return out, saved
+
+    def vjp(self, saved: list[list[Any]], g: torch.Tensor) -> torch.Tensor:
+        """``g^T da/dy`` (B, n_fb) for an actuation cotangent ``g`` (B, m)."""
+        outs = []
+        for (sel, ops, batched), sv in zip(self.groups, saved):
+            d = g if sel is None else g[sel]
+            for (kind, a, *_), s in zip(reversed(ops), reversed(sv)):
+                if kind == "lin":
+                    d = torch.bmm(d.unsqueeze(1), a).squeeze(1) if batched else d @ a
+                elif kind == "scale":
+                    d = d * a
+                elif kind == "tanh":
+                    d = torch.ops.aten.tanh_backward(d, s)
+                else:
+                    d = torch.ops.aten.threshold_backward(d, s, 0.0)
+            outs.append(d)
+        return outs[0] if self.identity else torch.cat(outs, 0)[self.inverse]
+
+
+def _stack_ops(members: list[tuple[list[_Op], list[int]]]) -> list[_Op]:
+    """Per-trajectory stacked operands of policies of one architecture (batch first).
+
+    A policy used by several trajectories is repeated once per trajectory; a linear layer
+    becomes ``W (Bg, out, in)`` and ``b (Bg, 1, out)`` for ``torch.baddbmm``.
+    """
+    reps = [len(ix) for _, ix in members]
+    out: list[_Op] = []
+    for j, (kind, _, _) in enumerate(members[0][0]):
+        stacked = []
+        for k in (1, 2):
+            vals = [ops[j][k] for ops, _ in members]
+            stacked.append(None if vals[0] is None else
+                           torch.cat([v.expand(n, *v.shape) for v, n in zip(vals, reps)], 0))
+        a, b = stacked
+        if kind == "lin":
+            # W^T stored contiguous as well: bmm would copy a transposed view at every call
+            out.append((kind, a.contiguous(), None if b is None else b[:, None, :],
+                        a.transpose(1, 2).contiguous()))
+        else:
+            out.append((kind, a, b))
+    return out
+
+
+def _policy_ops(policy: Any, m: int, n_fb: int, device: torch.device) -> list[_Op] | None:
+    """The policy as a list of primitive float64 operations, or None if it is not structured.
+
+    Recognised: gain matrices, ``nn.Linear``, ``nn.Sequential`` of Linear / Tanh / ReLU /
+    Identity (nested allowed) and flowctl's ``MLPPolicy``, ``a = bound tanh(net(y / scale))``.
+    ``MLPPolicy`` is recognised by its exact class name and module, which keeps the core
+    free of an (upward) import of :mod:`flowctl.design`; subclasses are not recognised since
+    they may override ``forward``. Any hook on a module disqualifies it.
+    """
+    if policy is None:
+        return None
+    if not callable(policy):
+        gain = torch.as_tensor(np.asarray(policy, dtype=float), dtype=_DTYPE, device=device)
+        return [("lin", gain.reshape(m, n_fb), None)]
+    if not isinstance(policy, nn.Module):
+        return None
+    for mod in policy.modules():
+        if mod._forward_hooks or mod._forward_pre_hooks:
+            return None
+    cls = type(policy)
+    ops: list[_Op] | None
+    if cls.__name__ == "MLPPolicy" and cls.__module__ == "flowctl.design.policies":
+        inner = _sequential_ops(getattr(policy, "net", None), device)
+        scale = getattr(policy, "inv_scale", None)
+        bound = getattr(policy, "bound", None)
+        if inner is None or not isinstance(scale, torch.Tensor) or scale.dtype != _DTYPE \
+                or not isinstance(bound, float):
+            return None
+        scale = scale.detach().to(device)
+        pre: list[_Op] = []
+        if not bool((scale == 1.0).all()):  # multiplying by one is exact: skip it
+            pre = [("scale", scale.expand(n_fb).clone(), None)]
+        post: list[_Op] = [("tanh", None, None)]
+        if bound != 1.0:
+            post.append(("scale", torch.full((m,), bound, dtype=_DTYPE, device=device), None))
+        ops = pre + inner + post
+    else:
+        ops = _sequential_ops(policy, device)
+    if ops is None:
+        return None
+    # shapes must chain from n_fb to m
+    width = n_fb
+    for kind, a, _ in ops:
+        if kind == "lin":
+            if a.shape[1] != width:
+                return None
+            width = a.shape[0]
+        elif kind == "scale" and a.shape != (width,):
+            return None
+    return ops if width == m else None
+
+
+def _sequential_ops(mod: Any, device: torch.device) -> list[_Op] | None:
+    """Primitive operations of a Linear / Tanh / ReLU / Identity (nested) ``nn.Sequential``."""
+    if type(mod) is nn.Linear:
+        w = mod.weight
+        if w.dtype != _DTYPE or (mod.bias is not None and mod.bias.dtype != _DTYPE):
+            return None
+        return [("lin", w.detach().to(device),
+                 None if mod.bias is None else mod.bias.detach().to(device))]
+    if type(mod) is nn.Tanh:
+        return [("tanh", None, None)]
+    if type(mod) is nn.ReLU and not mod.inplace:
+        return [("relu", None, None)]
+    if type(mod) is nn.Identity:
+        return []
+    if type(mod) is nn.Sequential:
+        out: list[_Op] = []
+        for sub in mod:
+            ops = _sequential_ops(sub, device)
+            if ops is None:
+                return None
+            out += ops
+        return out
+    return None
 
 
 def _as_policy(policy: Any, m: int, n_fb: int, device: torch.device
@@ -536,10 +756,12 @@ class ResidualStateSpace(nn.Module):
             (default: constant ``lr``, as in the seed).
         method : {'auto', 'autograd', 'adjoint'}
             How gradients are computed. ``'adjoint'``: a hand-written discrete adjoint of
-            the RK4 rollout (same gradient, about 3x faster on CPU); available for the MLP
-            NODE in open-loop mode with ReLU or tanh hidden layers. ``'autograd'``: torch
-            autograd through the rollout (every model and mode). ``'auto'``: the adjoint
-            where available.
+            the RK4 rollout (same gradient to round-off, 3-5x faster on CPU); available for
+            the MLP NODE with ReLU or tanh hidden layers, in open-loop mode and in
+            closed-loop mode when every policy is a gain matrix, a float64 ``nn.Linear`` or
+            ``nn.Sequential`` of Linear / Tanh / ReLU layers, or an ``MLPPolicy``.
+            ``'autograd'``: torch autograd through the rollout (every model, mode and
+            policy). ``'auto'``: the adjoint where available.
 
         Returns
         -------
@@ -579,6 +801,13 @@ class ResidualStateSpace(nn.Module):
             raise ValueError("trajectories must not be empty")
         batches, substeps = self._make_batches(trajs, mode, policy, feedback, dt, batch,
                                                segment)
+        if use_adjoint and mode == "closed_loop" and any(
+                bt.policies.plan() is None for bt in batches):
+            if method == "adjoint":
+                raise ValueError("method='adjoint' in closed-loop mode needs structured "
+                                 "policies (gain matrices, float64 nn.Linear / nn.Sequential "
+                                 "of Linear, Tanh, ReLU, or MLPPolicy); use 'autograd'")
+            use_adjoint = False
         hist = FitHistory(mode=mode)
         opt = torch.optim.Adam(params, lr=lr)
         sched = None
@@ -930,18 +1159,24 @@ class NODEStateSpace(ResidualStateSpace):
         return self.k * torch.tanh(self.net(z))
 
     def _supports_adjoint(self, mode: str) -> bool:
-        return mode == "open_loop" and self.activation in ("relu", "tanh")
+        # closed loop additionally needs structured policies, checked per batch in fit
+        return self.activation in ("relu", "tanh")
 
     def _adjoint_loss_grad(self, batch: _Batch, substeps: int, max_abs: float
                            ) -> tuple[float, list[torch.Tensor]]:
         """Epoch loss of a batch and its gradient by the hand-written discrete adjoint.
 
         Exactly the gradient of the RK4 rollout that autograd would give (same arithmetic,
-        different order of summation), for open-loop mode: a forward sweep without autograd
-        stores each stage's layer activations, a reverse sweep propagates the adjoint of the
-        state through the four RK4 stages and the MLP layer by layer, and the weight
-        gradients are formed at the end in one matrix product per layer over all stages.
-        This replaces ~40 small autograd nodes per RK4 stage by ~15 plain tensor operations.
+        different order of summation): a forward sweep without autograd stores each stage's
+        layer activations, a reverse sweep propagates the adjoint of the state through the
+        four RK4 stages and the MLP layer by layer, and the weight gradients are formed at
+        the end in one matrix product per layer over all stages. This replaces ~40 small
+        autograd nodes per RK4 stage by ~15 plain tensor operations.
+
+        In closed-loop mode (``batch.policies`` set, all of them structured, see
+        :class:`_PolicyBank`) the actuation of a stage is ``a = pi(C_fb x)`` where the
+        policy is on, so the stage's state cotangent gains ``C_fb^T (da/dy)^T g_a`` with
+        ``g_a`` the cotangent of ``a``; the policy's own parameters are frozen and get none.
 
         Returns
         -------
@@ -958,8 +1193,25 @@ class NODEStateSpace(ResidualStateSpace):
                    if isinstance(m, nn.Linear)]
         relu = self.activation == "relu"
         k, AB_T, A = self.k, self._AB_T, self.A
-        W1q = linears[0][0][:, :self.r].contiguous()
+        r = self.r
+        W1q = linears[0][0][:, :r].contiguous()
         n_layers = len(linears)
+        n_stage = 4 * n_steps
+        # closed loop: which steps have the policy on, and its stacked weights
+        plan = on = fb = fb_T = None
+        on_any = on_all = [False] * n_steps
+        if batch.policies is not None:
+            plan = batch.policies.plan()
+            if plan is None:
+                raise ValueError("the closed-loop adjoint needs structured policies")
+            on = batch.on.repeat_interleave(s, dim=1)  # (B, n_steps)
+            on_any = on.any(dim=0).tolist()
+            on_all = on.all(dim=0).tolist()
+            fb = batch.feedback
+            fb_T = fb.T
+            AB = AB_T.T.contiguous()  # [A B], (r, r + m)
+            W1 = linears[0][0]
+        pol_saved: list[Any] = [None] * n_stage
         # per stage (in time order): layer inputs (z, h_1, ..., h_{L-1}) and tanh output T
         inputs: list[list[torch.Tensor]] = [[] for _ in range(n_layers)]
         tanh_out: list[torch.Tensor] = []
@@ -978,14 +1230,24 @@ class NODEStateSpace(ResidualStateSpace):
                 tanh_out.append(T)
                 return torch.addmm(k * T, z, AB_T)
 
+            def act(x: torch.Tensor, jj: int, c: int, sid: int) -> torch.Tensor:
+                rec = a_stage[jj, c]
+                if not on_any[jj]:
+                    return rec
+                pol, pol_saved[sid] = plan.forward_saved(x @ fb_T)
+                return pol if on_all[jj] else torch.where(on[:, jj, None], pol, rec)
+
             x = batch.q0
             out = [x]
             for jj in range(n_steps):
-                ajj = a_stage[jj]
-                k1 = f(x, ajj[0])
-                k2 = f(x + (0.5 * dt) * k1, ajj[1])
-                k3 = f(x + (0.5 * dt) * k2, ajj[1])
-                k4 = f(x + dt * k3, ajj[2])
+                sid = 4 * jj
+                k1 = f(x, act(x, jj, 0, sid))
+                x2 = x + (0.5 * dt) * k1
+                k2 = f(x2, act(x2, jj, 1, sid + 1))
+                x3 = x + (0.5 * dt) * k2
+                k3 = f(x3, act(x3, jj, 1, sid + 2))
+                x4 = x + dt * k3
+                k4 = f(x4, act(x4, jj, 2, sid + 3))
                 x = x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
                 if (jj + 1) % s == 0:
                     out.append(x)
@@ -998,7 +1260,6 @@ class NODEStateSpace(ResidualStateSpace):
             wts[0] = wts[-1] = 0.5 * h
             gq = (2.0 * wts)[None, :, None] * err  # dL/dq at the samples
 
-            n_stage = 4 * n_steps
             deltas: list[list[torch.Tensor | None]] = [[None] * n_stage for _ in range(n_layers)]
             tanh_bw = torch.ops.aten.tanh_backward
             relu_bw = torch.ops.aten.threshold_backward
@@ -1011,7 +1272,15 @@ class NODEStateSpace(ResidualStateSpace):
                     d = d @ linears[li][0]
                     d = relu_bw(d, hl, 0.0) if relu else tanh_bw(d, hl)
                     deltas[li - 1][sid] = d
-                return torch.addmm(g @ A, d, W1q)
+                saved = pol_saved[sid]
+                if saved is None:
+                    return torch.addmm(g @ A, d, W1q)
+                gz = torch.addmm(g @ AB, d, W1)  # cotangent of z = [x, a]
+                ga = gz[:, r:]
+                jj = sid // 4
+                if not on_all[jj]:
+                    ga = torch.where(on[:, jj, None], ga, 0.0)
+                return torch.addmm(gz[:, :r], plan.vjp(saved, ga), fb)
 
             lam = gq[:, -1]
             for jj in range(n_steps - 1, -1, -1):

@@ -3,12 +3,15 @@
 Known answers used: the exact solution of a linear system under a piecewise-linear input
 (matrix exponential of the input-augmented system), the fourth-order convergence of RK4,
 the degree-4 Taylor polynomial that one RK4 step of a linear system is, finite-difference
-gradients, the divergence time of an unstable scalar system, and the Stuart-Landau
+gradients (also of the closed-loop discrete adjoint, which must moreover reproduce
+autograd's loss and gradient to round-off for a mix of policy kinds and switch-on times),
+the divergence time of an unstable scalar system, and the Stuart-Landau
 oscillator dz/dt = (mu + i omega) z - |z|^2 z (its cubic term is what the NODE must learn).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 
@@ -272,9 +275,144 @@ def test_adjoint_gradient_equals_autograd(activation, hidden):
     np.testing.assert_allclose(states["adjoint"][0], states["autograd"][0], rtol=1e-12)
     for key, value in states["autograd"][1].items():
         torch.testing.assert_close(states["adjoint"][1][key], value, rtol=1e-10, atol=1e-13)
-    with pytest.raises(ValueError, match="adjoint"):
-        model.fit(trajs, mode="closed_loop", policy=np.zeros((2, 3)), epochs=1,
+    with pytest.raises(ValueError, match="adjoint"):  # not a structured policy
+        model.fit(trajs, mode="closed_loop", policy=lambda y: y[:, :2] * 0.1, epochs=1,
                   method="adjoint")
+    with pytest.raises(ValueError, match="adjoint"):  # no adjoint for GELU
+        NODEStateSpace(A, model.B.numpy(), hidden=(3,), activation="gelu").fit(
+            trajs, epochs=1, method="adjoint")
+
+
+def _closed_loop_problem(activation="tanh"):
+    """A 3-state, 2-input NODE and trajectories with many kinds of policies (closed loop).
+
+    Policies: two different MLPPolicy of one architecture (batched together), one of them
+    shared by a second trajectory, an MLPPolicy of another architecture, a ReLU/Tanh
+    nn.Sequential, a gain matrix, the default policy (trajectory without one), a zero gain
+    never switched on (the adaptive loop's uncontrolled dataset) and a shorter trajectory
+    (a second batch); switch-on times differ.
+    """
+    from flowctl.design.policies import MLPPolicy
+
+    rng = np.random.default_rng(3)
+    A = -np.eye(3) + 0.4 * rng.standard_normal((3, 3))
+    B = rng.standard_normal((3, 2))
+    fb = rng.standard_normal((2, 3))
+    model = NODEStateSpace(A, B, hidden=(7, 6), activation=activation, k=0.5, seed=4)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.normal_(0.0, 0.5, generator=torch.Generator().manual_seed(p.numel()))
+    p1 = MLPPolicy(2, 2, hidden=(5, 4), bound=0.8, seed=1, input_scale=[0.5, 2.0])
+    p2 = MLPPolicy(2, 2, hidden=(5, 4), bound=0.8, seed=2, input_scale=[0.5, 2.0])
+    p3 = MLPPolicy(2, 2, hidden=(3,), activation="relu", seed=3)
+    seq = torch.nn.Sequential(torch.nn.Linear(2, 4), torch.nn.ReLU(), torch.nn.Linear(4, 2),
+                              torch.nn.Tanh()).double()
+    default = MLPPolicy(2, 2, hidden=(4,), seed=5)
+    t = np.arange(21) * 0.1
+    pols = [(p1, 0.5), (p2, 0.95), (p1, None), (p3, 1.2), (seq, 0.0),
+            (rng.standard_normal((2, 2)), 0.3), (None, 0.7), (np.zeros((2, 2)), 5.0)]
+    trajs = [Trajectory(t=t, q=rng.standard_normal((21, 3)), a=rng.standard_normal((21, 2)),
+                        policy=pol, t_on=t_on) for pol, t_on in pols]
+    t2 = np.arange(9) * 0.1
+    trajs.append(Trajectory(t=t2, q=rng.standard_normal((9, 3)),
+                            a=rng.standard_normal((9, 2)), policy=p2, t_on=0.2))
+    return model, trajs, default, fb
+
+
+@pytest.mark.parametrize("activation", ["tanh", "relu"])
+def test_closed_loop_adjoint_equals_autograd(activation):
+    """Closed-loop adjoint (batched policies, hand-written policy VJP) = autograd's gradient."""
+    model, trajs, default, fb = _closed_loop_problem(activation)
+    kw = dict(mode="closed_loop", policy=default, feedback=fb)
+    batches, subs = model._make_batches(trajs, "closed_loop", default, fb, 0.05, True, None)
+    assert len(batches) == 2 and subs == [2, 2]
+    params = list(model.net.parameters())
+    for bt, s in zip(batches, subs):
+        assert bt.policies.plan() is not None  # all structured: the fast path is used
+        value, grads = model._adjoint_loss_grad(bt, s, model.max_abs)
+        q, _ = model._rollout(bt, s, model.max_abs, False)
+        loss = _trapezoid(q, bt.q_ref, bt.h)
+        ref = torch.autograd.grad(loss, params)
+        assert abs(value - loss.item()) <= 1e-13 * abs(loss.item())
+        for g, gr in zip(grads, ref):
+            assert float(gr.abs().max()) > 0
+            torch.testing.assert_close(g, gr, rtol=1e-10, atol=1e-12 * float(gr.abs().max()))
+    # a whole fit: same losses and parameters after three Adam steps
+    for fit_kw in ({"dt": 0.05}, {"segment": 7, "batch": False}):
+        states = {}
+        for method in ("autograd", "adjoint"):
+            m = NODEStateSpace(model.A.numpy(), model.B.numpy(), hidden=(7, 6),
+                               activation=activation, k=0.5)
+            m.load_state_dict(model.state_dict())
+            hist = m.fit(trajs, epochs=3, lr=1e-2, method=method, restore_best=False,
+                         **kw, **fit_kw)
+            states[method] = (hist.loss, m.state_dict())
+        np.testing.assert_allclose(states["adjoint"][0], states["autograd"][0], rtol=1e-12)
+        for key, value in states["autograd"][1].items():
+            torch.testing.assert_close(states["adjoint"][1][key], value, rtol=1e-10,
+                                       atol=1e-13)
+    # the policies stay frozen and untouched
+    for tr in trajs:
+        if isinstance(tr.policy, torch.nn.Module):
+            assert all(p.requires_grad and p.grad is None for p in tr.policy.parameters())
+
+
+def test_closed_loop_unstructured_policies_fall_back_to_autograd():
+    """A plain callable, and a look-alike MLPPolicy whose forward differs, use autograd."""
+    from flowctl.design.policies import MLPPolicy
+
+    model, trajs, default, fb = _closed_loop_problem()
+
+    class Shifted(MLPPolicy):  # same name and module as MLPPolicy, another forward
+        def forward(self, y):
+            return super().forward(y) + 0.1
+
+    Shifted.__name__ = Shifted.__qualname__ = "MLPPolicy"
+    Shifted.__module__ = "flowctl.design.policies"
+    odd = Shifted(2, 2, hidden=(5, 4), bound=0.8, seed=1, input_scale=[0.5, 2.0])
+    assert type(odd).__module__ == "flowctl.design.policies"
+    for pol in (odd, lambda y: 0.3 * torch.tanh(y)):
+        cases = [dataclasses.replace(trajs[0], policy=pol), trajs[1]]
+        (bt,), _ = model._make_batches(cases, "closed_loop", default, fb, None, True, None)
+        assert bt.policies.plan() is None
+        with pytest.raises(ValueError, match="structured"):
+            model.fit(cases, mode="closed_loop", feedback=fb, epochs=1, method="adjoint")
+        losses = {}
+        for method in ("auto", "autograd"):
+            m = NODEStateSpace(model.A.numpy(), model.B.numpy(), hidden=(7, 6),
+                               activation="tanh", k=0.5)
+            m.load_state_dict(model.state_dict())
+            losses[method] = m.fit(cases, mode="closed_loop", feedback=fb, epochs=2, lr=1e-2,
+                                   method=method).loss
+        assert losses["auto"] == losses["autograd"]  # bitwise: the same code path
+
+
+def test_closed_loop_adjoint_matches_finite_differences():
+    """Independent check of the closed-loop adjoint: central differences of the loss."""
+    model, trajs, default, fb = _closed_loop_problem()
+    (bt,), (s,) = model._make_batches(trajs[:5], "closed_loop", default, fb, None, True, None)
+    _, grads = model._adjoint_loss_grad(bt, s, model.max_abs)
+    params = list(model.net.parameters())
+    gen = torch.Generator().manual_seed(0)
+    direction = [torch.randn(p.shape, generator=gen, dtype=torch.float64) for p in params]
+    analytic = sum(float((g * d).sum()) for g, d in zip(grads, direction))
+    eps = 1e-6
+    vals = []
+    for sign in (1.0, -1.0):
+        with torch.no_grad():
+            for p, d in zip(params, direction):
+                p.add_(sign * eps * d)
+            q, _ = model._rollout(bt, s, model.max_abs, False)
+            vals.append(float(_trapezoid(q, bt.q_ref, bt.h)))
+            for p, d in zip(params, direction):
+                p.add_(-sign * eps * d)
+    fd = (vals[0] - vals[1]) / (2 * eps)
+    assert abs(analytic - fd) <= 1e-7 * max(1.0, abs(fd)), (analytic, fd)
+
+
+def _trapezoid(q, q_ref, h):
+    e2 = ((q - q_ref) ** 2).sum(-1)
+    return (h * (e2.sum(-1) - 0.5 * (e2[:, 0] + e2[:, -1]))).sum()
 
 
 def test_divergence_is_detected_with_time():
