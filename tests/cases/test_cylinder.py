@@ -333,3 +333,19 @@ def test_snapshots_are_the_selected_field(tiny_cfg):
     assert rec.snapshots.shape == (4, sel.shape[0])
     np.testing.assert_allclose(rec.snapshot_t, [0.0, 0.05, 0.1, 0.15], atol=1e-12)
     np.testing.assert_allclose(rec.snapshots[0], sel @ x0, rtol=1e-12, atol=1e-14)
+
+
+def test_default_grid_startup_admits_the_production_step():
+    # Regression: on the validated default grid the developed shedding flow admits
+    # max_dt = 0.00927 against dt = 0.009, so a start-up criterion of 1.05 dt was never met
+    # and a fresh machine could not compute the developed state. The start-up must end
+    # (well before its 40-unit limit) with a flow that admits dt.
+    from flowctl.cases.cylinder.flow import get_case
+
+    cfg = C.preset("default")
+    case = get_case(cfg)
+    u, v, t = case.startup()
+    assert cfg.kick_time <= t < 40.0
+    s = case._new_solver(cfg.dt / 2)
+    s.set_fields(u, v, project=True, t=t)
+    assert s.max_dt() >= cfg.dt

@@ -137,8 +137,9 @@ class CylinderCase:
         """Start-up run from the impulsive start (cached in memory).
 
         The jets blow at ``kick_q`` for ``kick_time`` (breaking the symmetry); the run goes on
-        until ``max_dt() >= 1.05 cfg.dt`` (checked every half time unit), at least
-        ``kick_time``.
+        until ``max_dt() >= 1.01 cfg.dt`` (checked every half time unit), at least
+        ``kick_time``. The margin is small on purpose: on the default grid the developed
+        shedding flow admits 0.00927, only 3 % above its ``dt = 0.009``.
 
         Parameters
         ----------
@@ -169,7 +170,7 @@ class CylinderCase:
         n_kick = int(round(cfg.kick_time / dt0))
         if n_kick:
             s0.run(n_kick, inputs=np.full((n_kick, 1), cfg.kick_q))
-        while s0.max_dt() < 1.05 * cfg.dt:
+        while s0.max_dt() < 1.01 * cfg.dt:
             if s0.t > max_time:
                 raise ValueError(f"config 'dt' = {cfg.dt} exceeds the stability limit "
                                  f"{s0.max_dt():.4g} of the developing flow on this grid")

@@ -1,0 +1,553 @@
+"""Figures, tables, report and ``metrics.json`` of the cylinder study (:mod:`.study`).
+
+Figures are written as PNG and PDF (matplotlib, Agg), tables as Markdown and CSV; the report
+is Markdown plus one self-contained HTML page (:class:`flowctl.report.Report`).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from flowctl.runstore import write_json
+from flowctl.tables import write_table
+
+__all__ = ["write_outputs", "episode_rows", "seed_rows"]
+
+
+def _plt() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig: Any, stem: Path) -> Path:
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(stem.with_suffix(".png"), dpi=110, bbox_inches="tight")
+    fig.savefig(stem.with_suffix(".pdf"), bbox_inches="tight")
+    _plt().close(fig)
+    return stem.with_suffix(".png")
+
+
+def _f(x: Any) -> float:
+    try:
+        v = float(x)
+    except (TypeError, ValueError):
+        return float("nan")
+    return v
+
+
+# ----------------------------------------------------------------------------- tables
+def episode_rows(res: dict) -> list[dict[str, Any]]:
+    """Per-episode drag of every adaptive loop: ``loop, episode, mode, CD/CD0, reduction``.
+
+    Parameters
+    ----------
+    res : dict
+        Results of the study pipeline.
+
+    Returns
+    -------
+    list of dict
+    """
+    rows = []
+    loops = dict(res.get("adaptive", {}))
+    if res.get("pod"):
+        loops.update(res["pod"].get("adaptive", {}))
+    for name, run in loops.items():
+        for e in run["episodes"]:
+            m = e["metric"]
+            rows.append({"loop": name, "episode": e["index"], "training_mode": e["mode"],
+                         "CD_over_CD0": m, "drag_reduction_pct": 100 * (1 - m)
+                         if np.isfinite(m) else float("nan"),
+                         "CD_over_CD0_full_window": _f(
+                             e["info"].get("deploy", {}).get("metric_full_window", np.nan)),
+                         "stable": e["stable"], "dangerous": e["dangerous"],
+                         "rom_epochs": len(e["rom_loss"]), "policy_steps": len(e["policy_loss"]),
+                         "wall_s": e["wall_time"]})
+    return rows
+
+
+def seed_rows(res: dict) -> list[dict[str, Any]]:
+    """Best drag reduction of each method against the seed's numbers (section 4).
+
+    Parameters
+    ----------
+    res : dict
+        Results of the study pipeline.
+
+    Returns
+    -------
+    list of dict
+    """
+    from flowctl.cases.cylinder.study import SEED_RESULTS
+
+    ours: dict[str, tuple[float, str]] = {}
+    loops = dict(res.get("adaptive", {}))
+    if res.get("pod"):
+        loops.update(res["pod"].get("adaptive", {}))
+    for name, run in loops.items():
+        ours[name] = (100 * (1 - run["best_metric"]), f"episode {run['best_index']}")
+    ours["opposition K"] = (100 * (1 - res["opp_metric"][0]), f"K = {res['sweep_meta']['K']:.4g}")
+    drl = res.get("drl")
+    if drl:
+        for alg in ("td3", "sac"):
+            if alg in drl:
+                d = drl[alg]
+                ours[alg.upper()] = (100 * _f(d.get("best_drag_reduction")),
+                                     f"episode {d.get('best_episode')}")
+    rows = []
+    for name in sorted(set(ours) | set(SEED_RESULTS)):
+        v, note = ours.get(name, (float("nan"), "not run"))
+        rows.append({"method": name, "drag_reduction_pct": v, "where": note,
+                     "seed_pct": SEED_RESULTS.get(name, float("nan"))})
+    return rows
+
+
+# ----------------------------------------------------------------------------- figures
+def _fig_gain(root: Path, res: dict, cfg: dict) -> Path:
+    plt = _plt()
+    sw, sm = res["sweep"], res["sweep_meta"]
+    gains = np.asarray(sw["gains"], float)
+    t = np.asarray(res["unc"]["t"], float)
+    t = t[t >= cfg["episode"]["t_on"] - 1e-9]
+    fig, ax = plt.subplots(2, 2, figsize=(12, 7.5))
+    K, Kb = sm["K"], sm["K_bound"]
+    sign = np.sign(K) if K != 0 else 1.0
+    if "pick_up" in sw:
+        pg, pu = np.asarray(sw["pick_gains"], float), np.asarray(sw["pick_up"], float)
+    else:   # a run directory written before the picks were stored
+        idx = [int(np.argmin(np.abs(gains - k))) for k in (0.0, 0.5 * K, 0.75 * K, K)]
+        pg, pu = gains[idx], np.asarray(sw["up"], float)[idx]
+    for j, k in enumerate(pg):
+        over = np.isfinite(Kb) and abs(k) > abs(Kb)
+        ax[0, 0].plot(t[: pu.shape[1]], pu[j, :, 1], lw=1, ls="--" if over else "-",
+                      label=f"K = {k:.3g}" + (" (above the bound)" if over else ""))
+    # the linear ROM of the limit cycle may grow: scale to the recorded CFD amplitude
+    up_unc = np.asarray(res["unc"]["up"], float)[:, 1]
+    lim = 3.0 * float(np.max(np.abs(up_unc - up_unc.mean())))
+    ax[0, 0].set_ylim(-lim, lim)
+    ax[0, 0].axvline(cfg["episode"]["t_on"], color="k", ls=":", lw=0.8)
+    ax[0, 0].set(xlabel="t", ylabel="u'_p2 (ROM)", title="(a) linear ROM, a = K (u1 - u2)")
+    ax[0, 0].legend(fontsize=8)
+    mags = np.abs(gains)
+    side = (np.sign(gains) == sign) & (mags > 0)
+    ax[0, 1].semilogx(mags[side], np.asarray(sw["abscissa"])[side], ".-", label="max Re eig")
+    ax[0, 1].axhline(sm["level"], color="k", lw=0.8, ls=":")
+    if np.isfinite(Kb):
+        ax[0, 1].axvline(abs(Kb), color="r", lw=1, label=f"bound |K| = {abs(Kb):.3g}")
+    ax[0, 1].axvline(abs(K), color="g", lw=1, label=f"chosen |K| = {abs(K):.3g}")
+    ax[0, 1].set(xlabel="|K| (sign of the opposition side)", ylabel="spectral abscissa",
+                 title="(b) ROM loop stability")
+    ax2 = ax[0, 1].twinx()
+    J = np.asarray(sw["J"], float)
+    ax2.semilogx(mags[side], np.where(np.isfinite(J[side]), J[side] / sm["J0"], np.nan),
+                 "c--", lw=1)
+    ax2.set_ylabel("ROM wake cost J / J(K=0)", color="c")
+    ax2.set_yscale("log")
+    ax[0, 1].legend(fontsize=8, loc="upper left")
+    for arr, meta, lab in ((res["unc"], res["unc_meta"], "uncontrolled"),
+                           (res["opp"], res["opp_meta"], f"K = {K:.3g}"),
+                           (res["over"], res["over_meta"], f"K = {sm['K_over']:.3g}")):
+        if arr["t_full"].size > 1:
+            ax[1, 0].plot(arr["t_full"], arr["cd_full"], lw=0.8, label=lab)
+        else:
+            ax[1, 0].plot([], [], label=f"{lab}: {meta.get('diverged')}")
+    ax[1, 0].axvline(cfg["episode"]["t_on"], color="k", ls=":", lw=0.8)
+    ax[1, 0].set(xlabel="t", ylabel="C_D", title="(c) CFD drag histories")
+    ax[1, 0].legend(fontsize=8)
+    for arr, lab in ((res["opp"], f"K = {K:.3g}"), (res["over"], f"K = {sm['K_over']:.3g}")):
+        if arr["t_full"].size > 1:
+            ax[1, 1].plot(arr["t_full"], arr["q_full"], lw=0.8, label=lab)
+    ax[1, 1].set(xlabel="t", ylabel="jet Q", title="(d) CFD actuation")
+    ax[1, 1].legend(fontsize=8)
+    fig.tight_layout()
+    return _save(fig, root / "figures" / "opposition_gain")
+
+
+def _fig_accuracy(root: Path, acc: dict, stem: str, title: str, keys: tuple[str, ...],
+                  offset: np.ndarray | None = None) -> Path:
+    plt = _plt()
+    fig, ax = plt.subplots(2, 2, figsize=(12, 6.5), sharex=True)
+    for i, nm in enumerate(("uncontrolled", "opposition")):
+        a = acc[nm]
+        t = np.asarray(a["t"], float)
+        ref = a["linear"]["ref"]
+        for j in range(2):
+            axx = ax[j, i]
+            axx.plot(t, ref[:, j], "k", lw=1.2, label="CFD")
+            for key in keys:
+                if key not in a:
+                    continue
+                p = a[key].get("pred")
+                if p is not None:
+                    err = a[key].get("rel_error")
+                    lab = key if err is None else f"{key} (rel. error {err:.2f})"
+                    axx.plot(t, p[:, j], lw=0.9, ls="--" if key == "linear" else "-", label=lab)
+            axx.set(ylabel=f"u'_p{j + 1}", title=f"{nm}, up{j + 1}")
+            if j == 0:
+                axx.legend(fontsize=7)
+    for axx in ax[1]:
+        axx.set_xlabel("t")
+    fig.suptitle(title)
+    fig.tight_layout()
+    return _save(fig, root / "figures" / stem)
+
+
+def _fig_episodes(root: Path, res: dict, cfg: dict) -> Path | None:
+    loops = dict(res.get("adaptive", {}))
+    if res.get("pod"):
+        loops.update(res["pod"].get("adaptive", {}))
+    if not loops:
+        return None
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for name, run in loops.items():
+        idx = [e["index"] for e in run["episodes"]]
+        m = [e["metric"] if np.isfinite(e["metric"]) else np.nan for e in run["episodes"]]
+        ax.plot(idx, m, "o-", label=name)
+        bad = [i for i, e in zip(idx, run["episodes"]) if not e["stable"]]
+        if bad:
+            ax.plot(bad, [1.0] * len(bad), "rx")
+    ax.axhline(1.0, color="k", lw=0.8, label="uncontrolled")
+    ax.axhline(res["opp_metric"][0], color="grey", ls="--", lw=0.8, label="opposition K")
+    ax.set(xlabel="episode", ylabel=f"mean C_D / C_D0 ({cfg['episode']['metric_t0']:g} < t < "
+           f"{cfg['episode']['metric_t1']:g})", title="Drag per optimisation episode")
+    ax.legend(fontsize=8)
+    return _save(fig, root / "figures" / "episodes_drag")
+
+
+def _fig_losses(root: Path, res: dict) -> list[Path]:
+    plt = _plt()
+    out = []
+    loops = dict(res.get("adaptive", {}))
+    if res.get("pod"):
+        loops.update(res["pod"].get("adaptive", {}))
+    for name, run in loops.items():
+        fig, ax = plt.subplots(1, 2, figsize=(12, 4))
+        for e in run["episodes"]:
+            if e["rom_loss"]:
+                ax[0].semilogy(e["rom_loss"], lw=1, label=f"ep {e['index']} ({e['mode']})")
+            if e["policy_loss"]:
+                ax[1].plot(e["policy_loss"], lw=1, label=f"ep {e['index']}")
+        ax[0].set(xlabel="epoch", ylabel="ROM loss", title=f"{name}: ROM update")
+        ax[1].set(xlabel="step", ylabel="J_ROM / J_ROM,unc", title=f"{name}: policy update")
+        for a in ax:
+            a.legend(fontsize=7)
+        out.append(_save(fig, root / "figures" / f"losses_{name.replace(' ', '_')}"))
+    return out
+
+
+def _best_loop(res: dict) -> tuple[str, dict] | None:
+    loops = dict(res.get("adaptive", {}))
+    if res.get("pod"):
+        loops.update(res["pod"].get("adaptive", {}))
+    ok = [(n, r) for n, r in loops.items() if np.isfinite(r["best_metric"])]
+    if not ok:
+        return None
+    return min(ok, key=lambda nr: nr[1]["best_metric"])
+
+
+def _fig_best(root: Path, res: dict, cfg: dict) -> list[Path]:
+    best = _best_loop(res)
+    if best is None or best[1]["best_cfd"] is None:
+        return []
+    plt = _plt()
+    name, run = best
+    out = []
+    cfd = run["best_cfd"]
+    fig, ax = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    ax[0].plot(res["unc"]["t_full"], res["unc"]["cd_full"], "k", lw=0.8, label="uncontrolled")
+    ax[0].plot(res["opp"]["t_full"], res["opp"]["cd_full"], color="grey", lw=0.8,
+               label="opposition K")
+    ax[0].plot(cfd["t_full"], cfd["cd_full"], "r", lw=1,
+               label=f"{name} episode {run['best_index']}")
+    ax[0].axhline(res["cd0"], color="k", ls=":", lw=0.8)
+    ax[0].axvline(cfg["episode"]["t_on"], color="k", ls=":", lw=0.8)
+    ax[0].set(ylabel="C_D", title="Drag of the best controller")
+    ax[0].legend(fontsize=8)
+    ax[1].plot(cfd["t_full"], cfd["q_full"], "r", lw=0.8)
+    ax[1].set(xlabel="t", ylabel="jet Q")
+    out.append(_save(fig, root / "figures" / "best_drag"))
+    s = run["surface"]
+    if s is not None:
+        fig = plt.figure(figsize=(12, 5))
+        ax3 = fig.add_subplot(1, 2, 1, projection="3d")
+        ax3.plot_surface(s["Y1"], s["Y2"], s["A"], cmap="viridis", alpha=0.7, lw=0)
+        on = np.asarray(s["t"]) >= cfg["episode"]["t_on"] - 1e-9
+        n = min(len(s["y"]), len(s["a"]))
+        ax3.plot(s["y"][:n][on[:n], 0], s["y"][:n][on[:n], 1], s["a"][:n][on[:n]], "r", lw=0.8)
+        if np.any(on[:n]):
+            i0 = int(np.argmax(on[:n]))
+            ax3.scatter([s["y"][i0, 0]], [s["y"][i0, 1]], [s["a"][i0]], color="r", s=30)
+        ax3.set(xlabel="y1 = u1 - u2", ylabel="y2 = u3 - u4", zlabel="a = Q",
+                title="learned law a = pi(y1, y2) and closed loop")
+        ax2 = fig.add_subplot(1, 2, 2)
+        cs = ax2.contourf(s["Y1"], s["Y2"], s["A"], 21, cmap="viridis")
+        fig.colorbar(cs, ax=ax2, label="a = Q")
+        ax2.plot(s["y"][:n][on[:n], 0], s["y"][:n][on[:n], 1], "r", lw=0.6)
+        ax2.set(xlabel="y1 (mean-subtracted)", ylabel="y2", title="top view")
+        out.append(_save(fig, root / "figures" / "control_law"))
+    return out
+
+
+def _fig_pod(root: Path, pod: dict) -> Path:
+    acc = pod["accuracy"]
+    keys = ("projection", "linear", "node")
+    return _fig_accuracy(root, acc, "pod_rom_accuracy",
+                         f"POD-ROM (r_a = {pod['basis_meta']['r_a']}, r_c = "
+                         f"{pod['basis_meta']['r_c']}): up1, up2 from the coefficients", keys)
+
+
+# ----------------------------------------------------------------------------- outputs
+def write_outputs(root: Path, cfg: dict, origin: str, case: Any, res: dict) -> dict[str, Any]:
+    """Write figures, tables, ``report.md``/``report.html`` and ``metrics.json``.
+
+    Parameters
+    ----------
+    root : Path
+        Run directory.
+    cfg : dict
+        Study configuration.
+    origin : str
+        Where the configuration came from.
+    case : CylinderConfig
+        The flow configuration.
+    res : dict
+        Results of the study pipeline.
+
+    Returns
+    -------
+    dict
+        The metrics written to ``metrics.json``.
+    """
+    from flowctl.report import Report
+
+    root = Path(root)
+    tables = root / "tables"
+    sm = res["sweep_meta"]
+    ep_rows = episode_rows(res)
+    s_rows = seed_rows(res)
+    figs: dict[str, Any] = {"gain": _fig_gain(root, res, cfg),
+                            "ss_accuracy": _fig_accuracy(
+                                root, res["accuracy"], "ss_rom_accuracy",
+                                "SS-ROM on D0: linear (OpInf) vs NODE-corrected, against the CFD",
+                                ("linear", "node")),
+                            "episodes": _fig_episodes(root, res, cfg),
+                            "losses": _fig_losses(root, res), "best": _fig_best(root, res, cfg)}
+    if res.get("pod"):
+        figs["pod"] = _fig_pod(root, res["pod"])
+    drl_figs: list[Path] = []
+    if res.get("drl") and res.get("drl_module") is not None:
+        try:
+            got = res["drl_module"].drl_figures(res["drl"], root / "figures")
+            drl_figs = [Path(p) for p in (got.values() if isinstance(got, dict) else got or [])]
+        except Exception as exc:  # noqa: BLE001 - a figure failure must not lose the study
+            res["drl_status"] = f"ran; figures failed: {type(exc).__name__}: {exc}"
+
+    acc = res["accuracy"]
+    rom_rows = [
+        {"model": "SS-ROM OpInf (uncontrolled + random)", "r": res["rom0"]["A"].shape[0],
+         "reg_rel": res["rom0_meta"]["reg_rel"],
+         "rollout_error": res["rom0_meta"]["rollout_error"],
+         "residual": res["rom0_meta"]["residual"],
+         "max_real_eig": res["rom0_meta"]["max_real_eig"]},
+        {"model": "SS-ROM OpInf (D0)", "r": res["rom1"]["A"].shape[0],
+         "reg_rel": res["rom1_meta"]["reg_rel"],
+         "rollout_error": res["rom1_meta"]["rollout_error"],
+         "residual": res["rom1_meta"]["residual"],
+         "max_real_eig": res["rom1_meta"]["max_real_eig"],
+         "up_error_linear_unc": acc["uncontrolled"]["linear"]["rel_error"],
+         "up_error_node_unc": acc["uncontrolled"]["node"]["rel_error"],
+         "up_error_linear_opp": acc["opposition"]["linear"]["rel_error"],
+         "up_error_node_opp": acc["opposition"]["node"]["rel_error"]}]
+    pod = res.get("pod")
+    if pod:
+        pa = pod["accuracy"]
+        row = {"model": "POD-ROM OpInf (D0)", "r": pod["rom"]["A"].shape[0],
+               "reg_rel": pod["rom_meta"]["reg_rel"],
+               "rollout_error": pod["rom_meta"]["rollout_error"],
+               "residual": pod["rom_meta"]["residual"],
+               "max_real_eig": pod["rom_meta"]["max_real_eig"],
+               "up_error_linear_unc": pa["uncontrolled"]["linear"]["rel_error"],
+               "up_error_linear_opp": pa["opposition"]["linear"]["rel_error"]}
+        if "node" in pa["uncontrolled"]:
+            row["up_error_node_unc"] = pa["uncontrolled"]["node"]["rel_error"]
+            row["up_error_node_opp"] = pa["opposition"]["node"]["rel_error"]
+        rom_rows.append(row)
+    wall_rows = [{"step": k, "wall_s": v} for k, v in res["step_wall"].items()]
+    loops = dict(res.get("adaptive", {}))
+    if pod:
+        loops.update(pod.get("adaptive", {}))
+    for name, run in loops.items():
+        # the episodes' own wall times (a resumed loop reuses them)
+        wall_rows.append({"step": f"adaptive loop {name}",
+                          "wall_s": float(sum(e["wall_time"] for e in run["episodes"]))})
+    if res.get("drl"):
+        for alg in ("td3", "sac"):
+            if alg in res["drl"]:
+                wall_rows.append({"step": f"DRL {alg.upper()} training",
+                                  "wall_s": _f(res["drl"][alg].get("wall_time"))})
+    write_table(ep_rows or [{"loop": "none"}], tables / "episodes")
+    write_table(s_rows, tables / "seed_comparison")
+    write_table(rom_rows, tables / "roms")
+    write_table(wall_rows, tables / "wall_times")
+
+    flow_time = res["flow_time_all"]   # every CFD run, the adaptive loops' included
+    drl = res.get("drl")
+    drl_metrics = None
+    if drl:
+        drl_metrics = {"cd0": _f(drl.get("cd0")), "reference_return": _f(
+            drl.get("reference_return"))}
+        for alg in ("td3", "sac"):
+            if alg in drl:
+                d = drl[alg]
+                drl_metrics[alg] = {k: d.get(k) for k in ("best_episode", "best_drag_reduction",
+                                                          "wall_time", "env_steps",
+                                                          "env_steps_run")}
+                drl_metrics[alg]["normalized_returns"] = list(
+                    np.asarray(d.get("normalized_returns", []), float))
+                drl_metrics[alg]["mean_cd"] = list(np.asarray(d.get("mean_cd", []), float))
+    metrics: dict[str, Any] = {
+        "origin": origin, "grid": cfg["flow"]["preset"], "dt": case.dt,
+        "control_period": case.control_period, "q_max": case.q_max, "rom_dt": res["rom_dt"],
+        "cd0": res["cd0"], "cd0_metric_window": res["cd0_metric_window"],
+        "ss_rom": {"r": res["layout"]["r"], "augmented": res["layout"]["augmented"],
+                   "opinf_residual_random": res["rom0_meta"]["residual"],
+                   "opinf_residual_d0": res["rom1_meta"]["residual"],
+                   "node_epochs_run": res["node_meta"]["epochs_run"],
+                   "node_epoch_s": res["node_meta"]["epoch_s"],
+                   "node_loss_first": float(res["node"]["loss"][0]),
+                   "node_loss_best": float(res["node_meta"]["best_loss"]),
+                   "up_rel_error": {nm: {k: acc[nm][k]["rel_error"] for k in ("linear", "node")}
+                                    for nm in ("uncontrolled", "opposition")}},
+        "opposition": {"K": sm["K"], "K_bound_rom": sm["K_bound"], "K_over": sm["K_over"],
+                       "K_best_sweep": sm["K_best_sweep"],
+                       "rom_J_ratio_K": sm["J_K"] / sm["J0"] if sm["J0"] > 0 else None,
+                       "cfd_CD_over_CD0": res["opp_metric"][0],
+                       "cfd_CD_over_CD0_full_window": res["opp_metric"][1],
+                       "cfd_over_CD_over_CD0": res["over_metric"][0],
+                       "cfd_over_diverged": res["over_meta"].get("diverged")},
+        "adaptive_status": res["adaptive_status"],
+        "adaptive": {name: {"metrics": [e["metric"] for e in run["episodes"]],
+                            "modes": [e["mode"] for e in run["episodes"]],
+                            "stable": [e["stable"] for e in run["episodes"]],
+                            "best_index": run["best_index"], "best_metric": run["best_metric"],
+                            "best_drag_reduction": 1 - run["best_metric"],
+                            "deployments_run": run["deployments_run"],
+                            "wall_s": run["wall_s"]} for name, run in loops.items()},
+        "pod": None if not pod else {
+            "r_a": pod["basis_meta"]["r_a"], "r_c": pod["basis_meta"]["r_c"],
+            "n_dof": pod["basis_meta"]["n_dof"], "opinf_residual": pod["rom_meta"]["residual"],
+            "output_map_residual_up": pod["res_perf"], "output_map_residual_fb": pod["res_fb"],
+            "up_rel_error_linear": {nm: pod["accuracy"][nm]["linear"]["rel_error"]
+                                    for nm in ("uncontrolled", "opposition")},
+            "adaptive_status": pod.get("adaptive_status", "ran" if pod["adaptive"] else
+                                       "disabled in the configuration")},
+        "drl_status": res["drl_status"], "drl": drl_metrics,
+        "seed_comparison": s_rows,
+        "wall_time_s": res["wall_s"], "wall_time_total_s": res["wall_total_s"],
+        "flow_time_units": flow_time, "flow_time_units_new": res["flow_time_new"],
+        "developed_state": res["developed"],
+        "steps_computed": res["computed"], "steps_reused": res["reused"],
+    }
+    write_json(root / "metrics.json", metrics)
+
+    # ---- report
+    R = Report("Square-cylinder wake: adaptive ROM-based RL (seed section 4)", root)
+    R.text(f"Configuration: {origin} (grid preset '{cfg['flow']['preset']}', dt = {case.dt}, "
+           f"control period {case.control_period}, |Q| <= {case.q_max}). Wall time "
+           f"{res['wall_s']:.0f} s this invocation ({res['wall_total_s']:.0f} s over all "
+           f"invocations), {flow_time:.0f} CFD time units in all runs "
+           f"({res['flow_time_new']:.0f} computed now); steps reused: {len(res['reused'])}.")
+    R.heading("1. Uncontrolled flow")
+    R.text(f"C_D0 = {res['cd0']:.4f} (mean over the {cfg['episode']['duration']:g}-unit "
+           f"uncontrolled episode; {res['cd0_metric_window']:.4f} over the metric window "
+           f"{cfg['episode']['metric_t0']:g} < t < {cfg['episode']['metric_t1']:g}).")
+    R.heading("2. SS-ROM")
+    lay = res["layout"]
+    R.text(f"State: the streamwise velocity ('{lay['components']}') at the 47 sensors of the "
+           f"0.45 <= x <= 2.5, |y| <= 0.75 grid, mean-subtracted; up1, up2 are grid points; "
+           f"not on the grid and added to the state: {', '.join(lay['augmented']) or 'none'} "
+           f"(r = {lay['r']}). OpInf (6th-order derivatives); the relative ridge parameter is "
+           f"chosen among {cfg['ss_rom']['reg_rel']} by the multi-start rollout error over "
+           f"{cfg['ss_rom']['val_horizon']:g} time units: {res['rom0_meta']['reg_rel']:g} "
+           f"(uncontrolled + random, rollout error {res['rom0_meta']['rollout_error']:.3g}), "
+           f"{res['rom1_meta']['reg_rel']:g} (D0, {res['rom1_meta']['rollout_error']:.3g}).")
+    R.table(rom_rows, caption="ROMs: OpInf residual, spectral abscissa, relative error of the "
+            "open-loop prediction of up1, up2 over the record")
+    R.heading("3. Opposition controller a = K (u1 - u2)")
+    kb = sm["K_bound"]
+    R.text(f"Designed on the linear ROM (uncontrolled + random input). The wake cost falls "
+           f"with |K| on the opposition side (sign {np.sign(sm['K']):+.0f}) up to "
+           f"K = {sm['K_best_sweep']:.4g} on the sweep; the ROM bound is K = {kb:.4g} "
+           f"(criterion: {sm.get('bound_criterion')}; seed: unstable above 85 in its "
+           f"units). Chosen K = {sm['K']:.4g} (= {cfg['gain']['margin']:g} x bound; seed: 80), "
+           f"ROM wake cost {sm['J_K'] / sm['J0']:.3g} x uncontrolled. CFD: C_D/C_D0 = "
+           f"{res['opp_metric'][0]:.4f} (drag reduction {100 * (1 - res['opp_metric'][0]):.2f} "
+           f"%) with K, and with K = {sm['K_over']:.4g} above the bound: "
+           + (f"diverged ({res['over_meta']['diverged']}), as the seed's K = 85 did."
+              if res["over_meta"].get("diverged")
+              else f"C_D/C_D0 = {res['over_metric'][0]:.4f}: unlike the seed's K = 85 it did "
+                   f"not diverge, so the linear ROM's bound does not carry over to the CFD "
+                   f"here (the linear ROM of the limit cycle is itself unstable, spectral "
+                   f"abscissa {sm['level']:.3g} without control)."))
+    R.figure(figs["gain"], "Opposition control: ROM sweep, stability bound, CFD drag")
+    R.heading("4. NODE correction and adaptive loops (SS-ROM)")
+    nm = res["node_meta"]
+    R.text(f"NODE trained on D0 = [uncontrolled, opposition] (open loop): {nm['epochs_run']} "
+           f"epochs ({nm['epoch_s']:.3g} s each), loss {res['node']['loss'][0]:.4g} -> "
+           f"{nm['best_loss']:.4g}; relative up error linear vs NODE: uncontrolled "
+           f"{acc['uncontrolled']['linear']['rel_error']:.3g} vs "
+           f"{acc['uncontrolled']['node']['rel_error']:.3g}, opposition "
+           f"{acc['opposition']['linear']['rel_error']:.3g} vs "
+           f"{acc['opposition']['node']['rel_error']:.3g}. The adaptive loops start from this "
+           "model.")
+    R.figure(figs["ss_accuracy"], "Linear vs NODE-corrected SS-ROM against the CFD (up1, up2)")
+    R.text(f"Adaptive loop: {res['adaptive_status']}.")
+    if ep_rows:
+        R.table(ep_rows, caption="Per-episode drag C_D/C_D0 of every loop")
+    if figs["episodes"] is not None:
+        R.figure(figs["episodes"], "Mean drag per episode (seed figure: OL vs mixed)")
+    for p in figs["losses"]:
+        R.figure(p, "ROM and policy losses per episode")
+    for p in figs["best"]:
+        R.figure(p, p.stem.replace("_", " "))
+    R.heading("5. POD-ROM")
+    if pod:
+        R.text(f"Two-stage POD of the uncontrolled and opposition snapshots: r_a = "
+               f"{pod['basis_meta']['r_a']}, r_c = {pod['basis_meta']['r_c']}, "
+               f"{pod['basis_meta']['n_dof']} velocity values per snapshot, base = uncontrolled "
+               f"mean; up and the feedback from the coefficients by least squares (residual "
+               f"{pod['res_perf']:.3g} and {pod['res_fb']:.3g}). Adaptive loop: "
+               f"{metrics['pod']['adaptive_status']}.")
+        R.figure(figs["pod"], "POD-ROM accuracy at up1, up2")
+    else:
+        R.text("POD-ROM disabled in this configuration.")
+    R.heading("6. Model-free DRL (TD3, SAC)")
+    R.text(f"DRL comparison: {res['drl_status']}."
+           + (f" {cfg['drl']['episodes']} episodes of {cfg['drl']['episode_duration']:g} "
+              f"time units per algorithm, reward '{cfg['drl']['reward']}'; the drag "
+              "reduction is that of the best episode's mean C_D over the whole episode "
+              "(the environment's own episodes, not the 30 < t < 45 window of the loops), and "
+              "their CFD time is not in the total above." if drl_metrics else ""))
+    if drl_metrics:
+        R.table([{"algorithm": a.upper(), **{k: drl_metrics[a][k] for k in
+                                             ("best_episode", "best_drag_reduction",
+                                              "wall_time", "env_steps")}}
+                 for a in ("td3", "sac") if a in drl_metrics], caption="DRL baselines")
+    for p in drl_figs:
+        if Path(p).suffix == ".png" and Path(p).exists():
+            R.figure(p, Path(p).stem.replace("_", " "))
+    R.heading("7. Against the seed")
+    R.table(s_rows, caption="Best drag reduction (%) against the seed's")
+    R.table(wall_rows, caption="Wall times (s)")
+    R.heading("Configuration")
+    R.text("The full configuration is in config.toml; every number above was produced by it.")
+    R.write()
+    return metrics
