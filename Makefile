@@ -22,7 +22,13 @@ study: venv
 study-quick: venv
 	$(BIN)/flowctl study blasius --config quick --out runs/blasius-quick
 
+study-cylinder: venv
+	$(BIN)/flowctl study cylinder --out runs/cylinder
+
+study-cylinder-quick: venv
+	$(BIN)/flowctl study cylinder --config quick --out runs/cylinder-quick
+
 bench: venv
 	for f in benchmarks/bench_*.py; do $(BIN)/python $$f || exit 1; done
 
-.PHONY: venv test study study-quick bench
+.PHONY: venv test study study-quick study-cylinder study-cylinder-quick bench
