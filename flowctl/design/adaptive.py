@@ -430,9 +430,24 @@ def _frozen_copy(policy: torch.nn.Module, state: dict[str, torch.Tensor] | None 
     return pc.eval()
 
 
+def _module_settings(mod: torch.nn.Module) -> str:
+    """The non-weight settings of a module: its structure (``repr`` shows the layers and
+    activations), its plain attributes (a policy's ``bound``, a model's ``dt``,
+    ``max_abs``) and, for a ROM, its own configuration."""
+    plain = {k: v for k, v in sorted(vars(mod).items())
+             if not k.startswith("_") and k != "training"
+             and isinstance(v, (bool, int, float, str, tuple, list))}
+    parts = [type(mod).__module__, type(mod).__qualname__, repr(mod), repr(plain)]
+    config = getattr(mod, "_config", None)
+    if callable(config):
+        parts.append(repr(config()))
+    return "\n".join(parts)
+
+
 def _fingerprint(*modules: torch.nn.Module) -> str:
     h = hashlib.sha256()
     for mod in modules:
+        h.update(_module_settings(mod).encode())
         for k, v in mod.state_dict().items():
             h.update(k.encode())
             h.update(np.ascontiguousarray(v.detach().cpu().numpy()).tobytes())
@@ -449,8 +464,13 @@ def _data_fingerprint(data: Sequence[Deployment]) -> str:
                 if arr is not None:
                     h.update(np.ascontiguousarray(np.asarray(arr, dtype=float)).tobytes())
             h.update(repr(tr.t_on).encode())
-            if tr.policy is not None and not callable(tr.policy):
+            if isinstance(tr.policy, torch.nn.Module):
+                h.update(_fingerprint(tr.policy).encode())
+            elif tr.policy is not None and not callable(tr.policy):
                 h.update(np.ascontiguousarray(np.asarray(tr.policy, dtype=float)).tobytes())
+            elif tr.policy is not None:
+                # a plain callable cannot be hashed by content: its identity is all we have
+                h.update(repr(getattr(tr.policy, "__qualname__", type(tr.policy))).encode())
     return h.hexdigest()[:16]
 
 
@@ -610,6 +630,7 @@ def adaptive_loop(
     stop_converged: bool = False,
     fit_kwargs: dict[str, Any] | None = None,
     optimize_kwargs: dict[str, Any] | None = None,
+    key_extra: Any = None,
 ) -> AdaptiveResult:
     """Run the seed's adaptive ROM-based RL loop (section 2.3; settings of section 4.2).
 
@@ -699,6 +720,13 @@ def adaptive_loop(
         Extra keyword arguments of ``model.fit`` (e.g. ``segment``, ``grad_clip``, ``dt``).
     optimize_kwargs : dict, optional
         Extra keyword arguments of :func:`flowctl.design.optimize` (e.g. ``max_grad_norm``).
+    key_extra : JSON-able, optional
+        Settings of ``deploy`` and ``rom_cost`` that the loop cannot see (the environment's
+        configuration, the cost window, the sensors): they enter the ``store`` key, so a
+        rerun after changing them recomputes the episodes instead of reusing stale ones.
+        The model's and policy's structure, settings and weights are always in the key;
+        ``deploy`` and ``rom_cost`` themselves are not (callables cannot be hashed by
+        content).
 
     Returns
     -------
@@ -786,6 +814,7 @@ def adaptive_loop(
             "data": _data_fingerprint(initial_data), "fit_kwargs": repr(sorted(
                 fit_kwargs.items())), "optimize_kwargs": repr(sorted(optimize_kwargs.items())),
             "rollouts": _data_fingerprint([Deployment(tr, 0.0) for tr in rollouts]),
+            "extra": key_extra,
         })
     n_init = len(initial_data)
     datasets: list[Deployment] = list(initial_data)
@@ -846,7 +875,10 @@ def adaptive_loop(
 
 def _relative_drop(history: Sequence[float]) -> float:
     vals = [v for v in history if math.isfinite(v)]
-    if not vals or vals[0] == 0:
+    if not vals:
+        # a failed update (diverged, nothing finite) is not evidence of convergence
+        return math.inf
+    if vals[0] == 0:
         return 0.0
     return (vals[0] - min(vals)) / abs(vals[0])
 
@@ -883,6 +915,9 @@ def _episode(k: int, *, deploy: DeployFn, model: ResidualStateSpace, policy: tor
     init_from: int | None = records[-1].index if records else None
     init_state = records[-1].policy_state if records else theta0
     if stabilized is not None and records:
+        # "the most recent historical version that produced stable results" (seed
+        # appendix): a dangerous policy is stable in the solver's sense, but restarting
+        # from it would also freeze the repulsion, whose gradient is exactly zero at d = 0
         good = [r for r in records if not r.dangerous]
         init_from = good[-1].index if good else None
         init_state = good[-1].policy_state if good else theta0
@@ -916,6 +951,9 @@ def _episode(k: int, *, deploy: DeployFn, model: ResidualStateSpace, policy: tor
     penalty: Callable[[], torch.Tensor] | None = None
     if stabilized is not None and stabilized.lambda_rep > 0:
         bad_states = [r.policy_state for r in records if r.dangerous]
+        # the seed spans X over "all stable datasets"; the dangerous ones are left out
+        # here so that the grid covers the region the safe policies actually visit, and
+        # a dangerous policy's large excursions do not dilute it
         good_trajs = [datasets[i].trajectory for i in range(len(datasets))
                       if stable[i] and not dangerous[i]]
         info["n_repelled"] = len(bad_states)

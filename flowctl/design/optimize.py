@@ -116,7 +116,8 @@ def optimize(
     patience : int, optional
         Also stop when the best loss has not improved for ``patience`` steps.
     seed : int, optional
-        ``torch.manual_seed(seed)`` before the first step (for stochastic closures).
+        Seeds torch's RNG before the first step (for stochastic closures), inside a fork of
+        the global RNG, which is restored on return.
     progress : bool, optional
         Show a tqdm progress bar.
     callback : callable, optional
@@ -169,86 +170,88 @@ def optimize(
     if patience is not None:
         patience = nonneg_int(patience, "patience", minimum=1)
 
-    torch.manual_seed(seed)
-    opt = torch.optim.Adam(groups if groups is not None else params, lr=lr, betas=betas)
-    base_lrs = [g["lr"] for g in opt.param_groups]
+    # the caller's global torch RNG is left as it was: seeding happens in a fork
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        opt = torch.optim.Adam(groups if groups is not None else params, lr=lr, betas=betas)
+        base_lrs = [g["lr"] for g in opt.param_groups]
 
-    def snapshot() -> dict[str, torch.Tensor]:
-        return {n: p.detach().clone() for n, p in zip(names, params)}
+        def snapshot() -> dict[str, torch.Tensor]:
+            return {n: p.detach().clone() for n, p in zip(names, params)}
 
-    def restore(state: dict[str, torch.Tensor]) -> None:
-        with torch.no_grad():
-            for n, p in zip(names, params):
-                p.copy_(state[n])
+        def restore(state: dict[str, torch.Tensor]) -> None:
+            with torch.no_grad():
+                for n, p in zip(names, params):
+                    p.copy_(state[n])
 
-    history: list[float] = []
-    best_hist: list[float] = []
-    best_loss, best_state, best_step = math.inf, snapshot(), -1
-    reason, n_div, scale = "max_steps", 0, 1.0
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-        bar = tqdm(total=max_steps, desc="optimize")
-    for k in range(max_steps):
-        opt.zero_grad(set_to_none=True)
-        diverged = False
-        try:
-            loss = loss_fn()
-            if not isinstance(loss, torch.Tensor) or loss.numel() != 1:
-                raise TypeError("loss_fn must return a scalar torch.Tensor")
-            value = float(loss.detach())
-            if not math.isfinite(value):
-                raise SimulationDiverged(f"non-finite loss {value} at step {k}", where="loss")
-            loss.backward()
-            grads_ok = all(p.grad is None or bool(torch.isfinite(p.grad).all()) for p in params)
-            if not grads_ok:
-                raise SimulationDiverged(f"non-finite gradient at step {k}", where="gradient")
-        except SimulationDiverged:
-            if on_diverge == "raise" or best_step < 0:
-                raise
-            diverged, value = True, math.nan
-        history.append(value)
-        if bar is not None:
-            bar.update(1)
-            bar.set_postfix(loss=value)
-        if diverged:
-            n_div += 1
-            if n_div > max_diverged:
-                reason = "diverged"
-                break
-            restore(best_state)
-            scale *= 0.5
-            opt = torch.optim.Adam(groups if groups is not None else params, lr=lr, betas=betas)
-            for g, l0 in zip(opt.param_groups, base_lrs):
-                g["lr"] = l0 * scale
+        history: list[float] = []
+        best_hist: list[float] = []
+        best_loss, best_state, best_step = math.inf, snapshot(), -1
+        reason, n_div, scale = "max_steps", 0, 1.0
+        bar = None
+        if progress:
+            from tqdm.auto import tqdm
+            bar = tqdm(total=max_steps, desc="optimize")
+        for k in range(max_steps):
+            opt.zero_grad(set_to_none=True)
+            diverged = False
+            try:
+                loss = loss_fn()
+                if not isinstance(loss, torch.Tensor) or loss.numel() != 1:
+                    raise TypeError("loss_fn must return a scalar torch.Tensor")
+                value = float(loss.detach())
+                if not math.isfinite(value):
+                    raise SimulationDiverged(f"non-finite loss {value} at step {k}", where="loss")
+                loss.backward()
+                grads_ok = all(p.grad is None or bool(torch.isfinite(p.grad).all()) for p in params)
+                if not grads_ok:
+                    raise SimulationDiverged(f"non-finite gradient at step {k}", where="gradient")
+            except SimulationDiverged:
+                if on_diverge == "raise" or best_step < 0:
+                    raise
+                diverged, value = True, math.nan
+            history.append(value)
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(loss=value)
+            if diverged:
+                n_div += 1
+                if n_div > max_diverged:
+                    reason = "diverged"
+                    break
+                restore(best_state)
+                scale *= 0.5
+                opt = torch.optim.Adam(groups if groups is not None else params, lr=lr, betas=betas)
+                for g, l0 in zip(opt.param_groups, base_lrs):
+                    g["lr"] = l0 * scale
+                best_hist.append(best_loss)
+                continue
+            if value < best_loss:
+                best_loss, best_state, best_step = value, snapshot(), k
             best_hist.append(best_loss)
-            continue
-        if value < best_loss:
-            best_loss, best_state, best_step = value, snapshot(), k
-        best_hist.append(best_loss)
-        if callback is not None and callback(k, value) is True:
-            reason = "callback"
-            break
-        if mode == "rel_decrease" and len(best_hist) > window:
-            old = best_hist[-1 - window]
-            if old - best_loss < frac * abs(old):
-                reason = "rel_decrease"
+            if callback is not None and callback(k, value) is True:
+                reason = "callback"
                 break
-        if mode == "tol" and len(history) >= 2 and math.isfinite(history[-2]) \
-                and abs(history[-2] - value) <= tol:
-            reason = "tol"
-            break
-        if patience is not None and k - best_step >= patience:
-            reason = "patience"
-            break
-        if k == max_steps - 1:
-            break  # the last evaluation needs no update
-        if max_grad_norm is not None:
-            torch.nn.utils.clip_grad_norm_(params, max_grad_norm)
-        opt.step()
-    if bar is not None:
-        bar.close()
-    restore(best_state)
-    return OptimizeResult(best_loss=best_loss, best_state=best_state, history=history,
-                          n_steps=len(history), stopped_reason=reason,
-                          lr_final=opt.param_groups[0]["lr"], n_diverged=n_div)
+            if mode == "rel_decrease" and len(best_hist) > window:
+                old = best_hist[-1 - window]
+                if old - best_loss < frac * abs(old):
+                    reason = "rel_decrease"
+                    break
+            if mode == "tol" and len(history) >= 2 and math.isfinite(history[-2]) \
+                    and abs(history[-2] - value) <= tol:
+                reason = "tol"
+                break
+            if patience is not None and k - best_step >= patience:
+                reason = "patience"
+                break
+            if k == max_steps - 1:
+                break  # the last evaluation needs no update
+            if max_grad_norm is not None:
+                torch.nn.utils.clip_grad_norm_(params, max_grad_norm)
+            opt.step()
+        if bar is not None:
+            bar.close()
+        restore(best_state)
+        return OptimizeResult(best_loss=best_loss, best_state=best_state, history=history,
+                              n_steps=len(history), stopped_reason=reason,
+                              lr_final=opt.param_groups[0]["lr"], n_diverged=n_div)

@@ -288,9 +288,12 @@ def test_rom_update_lowers_loss_on_collected_data(run4):
     # the recorded epoch losses are the same quantity (first epoch: the initial model)
     assert rec.rom_loss[0] == pytest.approx(before, rel=1e-10)
     assert min(rec.rom_loss) == pytest.approx(after, rel=1e-10)
-    # closed-loop episodes too (their loss is the closed-loop one; the model only improves)
-    for r in res.episodes[1:]:
-        assert min(r.rom_loss) <= r.rom_loss[0]
+    # later episodes too (mixed: closed-loop losses from episode 2): each update made
+    # progress on its own data and the stored model is the updated one, not the previous
+    for prev, r in zip(res.episodes[:-1], res.episodes[1:]):
+        assert min(r.rom_loss) < 0.99 * r.rom_loss[0], (r.index, r.rom_loss[:3])
+        assert any(not torch.equal(prev.model_state[k], r.model_state[k])
+                   for k in r.model_state)
 
 
 def test_policy_update_lowers_rom_cost(run4):
@@ -331,10 +334,20 @@ def test_resume_reuses_finished_episodes(run4, tmp_path):
     for k, v in r4.model.state_dict().items():
         torch.testing.assert_close(again.model.state_dict()[k], v, rtol=0, atol=0)
     np.testing.assert_array_equal(again.datasets[-1].trajectory.q, r4.datasets[-1].trajectory.q)
-    # other settings are not reused
+    # other settings are not reused: a loop setting, the environment's settings given as
+    # key_extra, and a policy setting that is not a weight (its output bound)
     d_other = CountingDeploy()
     _loop(d_other, 1, store=store, policy_lr=2e-2)
     assert d_other.calls == [0]
+    d_env = CountingDeploy()
+    _loop(d_env, 1, store=store, key_extra={"episode_duration": 99.0})
+    assert d_env.calls == [0]
+    d_bound = CountingDeploy()
+    model, policy = _fresh()
+    policy.bound = 0.5
+    adaptive_loop(d_bound, model, policy, rom_cost, _initial_data(), episodes=1,
+                  store=store, **SETTINGS)
+    assert d_bound.calls == [0]
 
 
 def test_unstable_deployments_are_recorded_and_never_best():
@@ -388,7 +401,7 @@ def test_stabilized_training_excludes_and_repels_dangerous_policy():
                 progress=True)
     e0, e1 = res.episodes
     assert e0.dangerous and e0.stable
-    assert not res.datasets[0].metric < 0  # reference stays
+    assert res.datasets[0].metric == pytest.approx(1.0)  # the uncontrolled reference
     assert 2 not in e1.datasets and e1.datasets == [0, 1]
     # restarted from theta_0 (no stable predecessor) with one dangerous policy repelled
     assert e1.info["policy_init"] is None and e1.info["n_repelled"] == 1

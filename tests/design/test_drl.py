@@ -413,3 +413,64 @@ def test_bad_input():
         agent.act(np.zeros(3))
     with pytest.raises(ValueError, match="obs"):
         agent.act(np.array([np.nan]))
+
+
+def test_td3_target_rejects_a_flat_reward():
+    # a (B,) reward would broadcast against (B, 1) Q values into a silent (B, B) target
+    s2 = torch.zeros((3, 1))
+    with pytest.raises(ValueError, match="reward must have shape"):
+        td3_target(torch.zeros(3), torch.zeros((3, 1)), s2, _ConstActor(0.0), _LinQ(1.0, 1.0),
+                   _LinQ(1.0, 1.0), torch.zeros((3, 1)), gamma=0.9, noise_clip=0.5)
+
+
+def test_polyak_update_formula():
+    from flowctl.design.drl.common import polyak_update
+
+    torch.manual_seed(0)
+    src, tgt = torch.nn.Linear(3, 2), torch.nn.Linear(3, 2)
+    before = [p.detach().clone() for p in tgt.parameters()]
+    polyak_update(tgt, src, 0.2)
+    for pb, pt, ps in zip(before, tgt.parameters(), src.parameters(), strict=True):
+        torch.testing.assert_close(pt, 0.8 * pb + 0.2 * ps.detach())
+
+
+def test_td3_actor_and_targets_update_every_policy_delay_critic_updates():
+    # Fujimoto et al. (2018), algorithm 1: critics every update; actor and all three target
+    # networks only on every policy_delay-th update
+    agent = TD3(UnstableScalar(), seed=1, policy_delay=2, **FAST)
+    rng = np.random.default_rng(0)
+    for _ in range(64):
+        s = rng.normal(size=1)
+        agent.buffer.add(s, rng.uniform(-1, 1, 1), float(-s[0] ** 2), 1.2 * s, False)
+
+    def flat(m):
+        return torch.cat([p.detach().reshape(-1) for p in m.parameters()]).clone()
+
+    changed = {"actor": [], "critic1": [], "actor_target": [], "critic1_target": []}
+    for _ in range(6):
+        prev = {name: flat(getattr(agent, name)) for name in changed}
+        agent._update()
+        agent.updates += 1  # as the training loop does after each update
+        for name in changed:
+            changed[name].append(not torch.equal(prev[name], flat(getattr(agent, name))))
+    assert changed["critic1"] == [True] * 6
+    assert changed["actor"] == [False, True] * 3
+    assert changed["actor_target"] == [False, True] * 3
+    assert changed["critic1_target"] == [False, True] * 3
+
+
+@pytest.mark.parametrize(("target_entropy", "grows"), [(5.0, True), (-50.0, False)])
+def test_sac_temperature_moves_towards_the_entropy_target(target_entropy, grows):
+    # J(alpha) = E[-alpha (log pi + H_target)]: entropy -E[log pi] below the target raises
+    # alpha (more exploration), above it lowers alpha. A 1-D tanh-Gaussian's entropy is at
+    # most log 2, so 5 is always above it and -50 always below.
+    agent = SAC(UnstableScalar(), seed=2, target_entropy=target_entropy, **FAST)
+    rng = np.random.default_rng(0)
+    for _ in range(64):
+        s = rng.normal(size=1)
+        agent.buffer.add(s, rng.uniform(-1, 1, 1), float(-s[0] ** 2), 1.2 * s, False)
+    before = float(agent.log_alpha.detach())
+    for _ in range(3):
+        agent._update()
+    after = float(agent.log_alpha.detach())
+    assert (after > before) if grows else (after < before)

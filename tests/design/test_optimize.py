@@ -182,3 +182,13 @@ def test_optimize_bad_input():
         optimize([w], lambda: w.sum(), early_stop=("fifteen",))
     with pytest.raises(ValueError, match="lr"):
         optimize([w], lambda: w.sum(), lr=-1.0)
+
+
+def test_optimize_leaves_the_global_rng_alone():
+    # seeding for stochastic closures happens in a fork: the caller's stream is untouched
+    torch.manual_seed(123)
+    expected = torch.rand(3)
+    torch.manual_seed(123)
+    x = torch.zeros(2, requires_grad=True)
+    optimize([x], lambda: ((x - torch.randn(2)) ** 2).sum(), lr=0.1, max_steps=5, seed=7)
+    torch.testing.assert_close(torch.rand(3), expected)

@@ -54,6 +54,12 @@ def td3_target(reward: torch.Tensor, terminated: torch.Tensor, next_obs: torch.T
     -------
     torch.Tensor, shape (B, 1)
     """
+    b = next_obs.shape[0]
+    for name, x in (("reward", reward), ("terminated", terminated)):
+        # a (B,) reward would broadcast against the (B, 1) Q values into a (B, B) target
+        if tuple(x.shape) != (b, 1):
+            raise ValueError(f"{name} must have shape ({b}, 1) to match next_obs, "
+                             f"got {tuple(x.shape)}")
     with torch.no_grad():
         a2 = (actor_target(next_obs) + noise.clamp(-noise_clip, noise_clip)).clamp(-1.0, 1.0)
         q = torch.minimum(critic1_target(next_obs, a2), critic2_target(next_obs, a2))
@@ -68,8 +74,9 @@ class TD3(OffPolicyAgent):
     rest (tau 0.005, policy delay 2, target noise 0.2 clipped at 0.5). Exploration adds
     Gaussian noise of standard deviation ``exploration_noise * noise_decay**episode`` (in
     units of the action half-range) to ``pi(s)``: the seed's "decay rate 0.998" is read as a
-    decay *per episode* (the seed does not say per what; per step it would vanish within a
-    single 500-step episode). One gradient update per environment step; the actor and all
+    decay *per episode* (the seed does not say per what; per step, 0.998^500 = 0.37 would
+    shrink it to 0.055 within one 500-step cylinder episode and to nothing within a few).
+    One gradient update per environment step; the actor and all
     target networks are updated every ``policy_delay`` critic updates (Fujimoto et al.,
     Algorithm 1) -- the seed's "target update interval 1" is the per-step critic schedule.
 
