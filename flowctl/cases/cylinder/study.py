@@ -83,14 +83,21 @@ DEFAULTS: dict[str, Any] = {
              "lr": 1.0e-4, "early_stop": 60, "stop_rel": 0.15, "seed": 0},
     "policy": {"hidden": [128, 128], "activation": "tanh", "seed": 0, "last_layer_gain": 1.0},
     # rom_epochs: the seed's M = 500 of later episodes lowered to 100 (the loop starts from
-    # the NODE trained on D0, so the first entry is a warm start too); policy_steps: seed
+    # the NODE trained on D0, so the first entry is a warm start too); policy_steps: seed.
+    # rom_lr: 1e-3 (seed 1e-4 with 5x the epochs): at 1e-4, 100 epochs left the loss on each
+    # new dataset ~20x that on D0 and the ROM over-optimistic about new policies;
+    # policy_lr (the seed gives none): 3e-4, at 1e-3 Adam's first steps overshot and later
+    # episodes redeployed the same policy. Measured on the default grid, open loop, 5
+    # episodes, best drag reduction (rom_lr, policy_lr): 2.8 % (1e-4, 1e-3), 1.2 % (1e-4,
+    # 3e-4), 1.3 % (3e-4, 3e-4), 3.1 % (1e-3, 1e-3), 3.2 % (1e-3, 3e-4), 0.8 % (1e-3, 1e-4);
+    # details in the preset
     "adaptive": {"enabled": True, "modes": ["open_loop", "mixed"], "episodes": 5,
                  "open_loop_episodes": 2, "rom_epochs": [100, 100], "policy_steps": [150, 50],
-                 "rom_lr": 1.0e-4, "policy_lr": 1.0e-3, "stop_rel": 0.15,
+                 "rom_lr": 1.0e-3, "policy_lr": 3.0e-4, "stop_rel": 0.15,
                  # windows W of the 15 % rule (epochs, steps; the seed names none); 0 = the
                  # loop's default, a fifth of the episode's budget (20 / 10 here, which
                  # stopped most updates after one window: best OL episode 1.1 % on the
-                 # default grid against 2.8 % with 50 / 25)
+                 # default grid against 2.8 % with 50 / 25, at rom_lr 1e-4, policy_lr 1e-3)
                  "rom_window": 50, "policy_window": 25, "max_datasets": 6,
                  "stabilized": False, "gamma_crit": 0.05, "lambda_rep": 1.0, "tau": 0.1,
                  "grid": 21, "seed": 0},
@@ -674,7 +681,12 @@ def _adaptive_run(cfg: dict, case: Any, S: _Steps, root: Path, resume: bool, spe
         stop_rel=float(ad["stop_rel"]), max_datasets=int(ad["max_datasets"]),
         rom_window=int(ad["rom_window"]) or None, policy_window=int(ad["policy_window"]) or None,
         stabilized=stab, store=RunStore(root / name, resume=resume), seed=int(ad["seed"]),
-        progress=bool(cfg["run"]["progress"]))
+        progress=bool(cfg["run"]["progress"]),
+        # what deploy and rom_cost depend on but the loop cannot see: a change recomputes
+        key_extra={"flow": case.to_dict(), "episode": dict(ep), "rom": dict(cfg["rom"]),
+                   "q_max": q_max, "rom_every": rom_every, "cd0": cd0, "J_ref": J_ref,
+                   "y_bar": np.asarray(y_bar, float).tolist(),
+                   "C_perf": np.asarray(spec["C_perf"], float).tolist()})
     wall = time.perf_counter() - t0
     S.flow_time_new += flow_time["t"]
     episodes = []
