@@ -35,6 +35,7 @@ _LAZY = {
     # plots and tables
     "bode": "flowctl.plots",
     "frequency_response_from_impulse": "flowctl.plots",
+    "save_figure": "flowctl.plots",
     "write_table": "flowctl.tables",
     "markdown_table": "flowctl.tables",
     # neural-ODE state-space model

@@ -24,7 +24,7 @@ from matplotlib.figure import Figure
 from flowctl._validation import as_finite_array, positive
 from flowctl.resample import _is_continuous
 
-__all__ = ["bode", "frequency_response_from_impulse"]
+__all__ = ["bode", "frequency_response_from_impulse", "save_figure"]
 
 _CHUNK = 2_000_000  # complex entries per block of the DFT matrix (~32 MB)
 _N_OMEGA = 600
@@ -237,10 +237,43 @@ def bode(systems: Any, labels: Sequence[str] | None = None, *, freq: str = "omeg
     if title:
         fig.suptitle(title)
     if save is not None:
-        stem = Path(save)
-        if stem.suffix.lower() in (".png", ".pdf"):
-            stem = stem.with_suffix("")
-        stem.parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(stem.with_name(stem.name + ".png"), dpi=150)
-        fig.savefig(stem.with_name(stem.name + ".pdf"))
+        save_figure(fig, save, dpi=150, close=False, tight=False)
     return fig
+
+
+def save_figure(fig: Any, stem: str | Path, *, dpi: int = 110, close: bool = True,
+                tight: bool = True) -> Path:
+    """Save a figure as ``<stem>.png`` and ``<stem>.pdf`` (the reports' two formats).
+
+    Parameters
+    ----------
+    fig : matplotlib.figure.Figure
+        The figure.
+    stem : str or path
+        Path without suffix (a ``.png``/``.pdf`` suffix is dropped); parent folders are
+        created.
+    dpi : int, optional
+        Resolution of the PNG (the PDF is vector).
+    close : bool, optional
+        Close the figure afterwards (frees a pyplot figure; harmless for a plain Figure).
+    tight : bool, optional
+        Save with ``bbox_inches='tight'``.
+
+    Returns
+    -------
+    pathlib.Path
+        The PNG path (for embedding in a report).
+    """
+    stem = Path(stem)
+    if stem.suffix.lower() in (".png", ".pdf"):
+        stem = stem.with_suffix("")
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    kw = {"bbox_inches": "tight"} if tight else {}
+    png = stem.with_name(stem.name + ".png")
+    fig.savefig(png, dpi=dpi, **kw)
+    fig.savefig(stem.with_name(stem.name + ".pdf"), **kw)
+    if close:
+        import matplotlib.pyplot as plt
+
+        plt.close(fig)
+    return png

@@ -28,11 +28,9 @@ def _plt() -> Any:
 
 
 def _save(fig: Any, stem: Path) -> Path:
-    stem.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(stem.with_suffix(".png"), dpi=110, bbox_inches="tight")
-    fig.savefig(stem.with_suffix(".pdf"), bbox_inches="tight")
-    _plt().close(fig)
-    return stem.with_suffix(".png")
+    from flowctl.plots import save_figure
+
+    return save_figure(fig, stem)
 
 
 def _fmt(x: Any, digits: int = 4) -> str:

@@ -836,15 +836,7 @@ def main(config: Any = None, out: str | os.PathLike | None = None, resume: bool 
     int
         Exit code: 0 on success, 2 for a rejected configuration.
     """
-    import sys
+    from flowctl.cases._study_main import study_main
 
-    try:
-        load_study_config(config)
-    except ValueError as exc:
-        print(f"flowctl study cylinder: {exc}", file=sys.stderr)
-        return 2
-    metrics = run_study(config, out, resume)
-    root = Path(out if out is not None else "runs/cylinder")
-    print(f"report: {root / 'report.md'}  ({metrics['wall_time_s']:.0f} s wall, "
-          f"{metrics['flow_time_units']:.0f} CFD time units)")
-    return 0
+    return study_main("cylinder", load_study_config, run_study, config, out, resume,
+                      units="CFD time units")
