@@ -161,3 +161,41 @@ def load_config(source: str | Path | Mapping[str, Any] | None, defaults: Mapping
                 raise ValueError(f"config key {dotted!r} = {v!r} is out of range "
                                  f"[{low}, {high}]")
     return cfg, origin
+
+
+def dump_toml(cfg: Mapping[str, Mapping[str, Any]], *, header: str = "") -> str:
+    """Write a two-level configuration (tables of scalars and lists) as TOML text.
+
+    The inverse of :func:`read_toml` for the studies' configurations, used to record the
+    configuration a run actually used.
+
+    Parameters
+    ----------
+    cfg : mapping of str to mapping
+        ``{section: {key: value}}`` with bool, int, float, str or list values.
+    header : str, optional
+        A comment line written first (without the ``#``).
+
+    Returns
+    -------
+    str
+        TOML text, one ``[section]`` per table.
+    """
+    def val(v: Any) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        if isinstance(v, (list, tuple)):
+            return "[" + ", ".join(val(x) for x in v) + "]"
+        if isinstance(v, float):
+            return repr(v)
+        return str(v)
+
+    lines = [f"# {header}", ""] if header else []
+    for section, table in cfg.items():
+        lines.append(f"[{section}]")
+        for k, v in table.items():
+            lines.append(f"{k} = {val(v)}")
+        lines.append("")
+    return "\n".join(lines)

@@ -38,3 +38,15 @@ def test_toml_file(tmp_path):
 def test_unknown_preset():
     with pytest.raises(ValueError, match="preset"):
         load_config("no-such-preset", DEFAULTS, prefix="t")
+
+
+def test_dump_toml_round_trips():
+    import tomllib
+
+    from flowctl.config import dump_toml
+
+    cfg = {"a": {"x": 1, "y": 1e-06, "s": 'q"\\b', "l": [1.0, 2], "b": True},
+           "b": {"z": -0.5}}
+    text = dump_toml(cfg, header="used by a test")
+    assert text.startswith("# used by a test")
+    assert tomllib.loads(text) == cfg

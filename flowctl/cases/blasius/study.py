@@ -838,24 +838,9 @@ def _sweep_metrics(z: np.ndarray, dt: float, T: float, n_per: int, scale: float
 
 
 def _to_toml(cfg: dict, origin: str) -> str:
-    def val(v: Any) -> str:
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, str):
-            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-        if isinstance(v, (list, tuple)):
-            return "[" + ", ".join(val(x) for x in v) + "]"
-        if isinstance(v, float):
-            return repr(v)
-        return str(v)
+    from flowctl.config import dump_toml
 
-    lines = [f"# flowctl study blasius: configuration used (from {origin})", ""]
-    for section, table in cfg.items():
-        lines.append(f"[{section}]")
-        for k, v in table.items():
-            lines.append(f"{k} = {val(v)}")
-        lines.append("")
-    return "\n".join(lines)
+    return dump_toml(cfg, header=f"flowctl study blasius: configuration used (from {origin})")
 
 
 def main(config: Any = None, out: str | os.PathLike | None = None, resume: bool = False) -> int:
