@@ -213,6 +213,20 @@ def _to_toml(cfg: dict, origin: str) -> str:
     return dump_toml(cfg, header=f"flowctl study cylinder: configuration used (from {origin})")
 
 
+def _opinf_selected(trajs: list, regs: Any, cfg: dict, h: float) -> tuple[dict, dict]:
+    """OpInf with the ridge parameter chosen by rollout error (a RunStore step's arrays and
+    metadata): ``trajs`` are ``(Q, U, dt)`` as for :func:`flowctl.identification.opinf`."""
+    v = cfg["ss_rom"]
+    fit = sr.select_opinf(trajs, list(regs), max(2, int(round(v["val_horizon"] / h)) + 1),
+                          max(1, int(round(v["val_stride"] / h))))
+    eig = np.linalg.eigvals(fit["A"])
+    return ({"A": fit["A"], "B": fit["B"], "eig": eig, "residual_rms": fit["residual_rms"],
+             "regs": fit["regs"], "rollout_errors": fit["rollout_errors"]},
+            {"residual": fit["residual"], "reg": fit["reg"], "reg_rel": fit["reg_rel"],
+             "rollout_error": float(np.min(fit["rollout_errors"])),
+             "max_real_eig": float(np.max(eig.real))})
+
+
 # ----------------------------------------------------------------------------- steps
 class _Steps:
     """RunStore steps with per-step keys, wall times and the CFD time they cost."""
@@ -366,15 +380,7 @@ def _pipeline(cfg: dict, case: Any, S: _Steps, root: Path, resume: bool) -> dict
     def opinf_step(runs: list[dict], regs: list[float], state: Callable) -> tuple[dict, dict]:
         trajs = [(state(r)[_window(r, t_start)], np.asarray(r["q"], float)[_window(r, t_start)],
                   h) for r in runs]
-        v = cfg["ss_rom"]
-        fit = sr.select_opinf(trajs, list(regs), max(2, int(round(v["val_horizon"] / h)) + 1),
-                              max(1, int(round(v["val_stride"] / h))))
-        eig = np.linalg.eigvals(fit["A"])
-        return ({"A": fit["A"], "B": fit["B"], "eig": eig, "residual_rms": fit["residual_rms"],
-                 "regs": fit["regs"], "rollout_errors": fit["rollout_errors"]},
-                {"residual": fit["residual"], "reg": fit["reg"], "reg_rel": fit["reg_rel"],
-                 "rollout_error": float(np.min(fit["rollout_errors"])),
-                 "max_real_eig": float(np.max(eig.real))})
+        return _opinf_selected(trajs, regs, cfg, h)
 
     k_ss = (*k_flow, "random", "ss_rom")
     log("SS-ROM: OpInf on uncontrolled + random")
@@ -754,16 +760,7 @@ def _pod_part(cfg: dict, case: Any, S: _Steps, root: Path, resume: bool, unc: di
         for r in (unc_p, opp_p):
             w = _window(r, t_start)
             trajs.append((pod_q(r)[w], np.asarray(r["q"], float)[w], h))
-        v = cfg["ss_rom"]
-        fit = sr.select_opinf(trajs, list(pc["reg_rel"]),
-                              max(2, int(round(v["val_horizon"] / h)) + 1),
-                              max(1, int(round(v["val_stride"] / h))))
-        eig = np.linalg.eigvals(fit["A"])
-        return ({"A": fit["A"], "B": fit["B"], "eig": eig, "residual_rms": fit["residual_rms"],
-                 "regs": fit["regs"], "rollout_errors": fit["rollout_errors"]},
-                {"residual": fit["residual"], "reg": fit["reg"], "reg_rel": fit["reg_rel"],
-                 "rollout_error": float(np.min(fit["rollout_errors"])),
-                 "max_real_eig": float(np.max(eig.real))})
+        return _opinf_selected(trajs, pc["reg_rel"], cfg, h)
 
     rom, rom_m = S.step("podrom_d0", S.key(*k_pod), opinf_pod)
     d0 = [traj(unc_p, pod_q), traj(opp_p, pod_q, opp_policy)]

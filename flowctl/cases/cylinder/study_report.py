@@ -40,6 +40,14 @@ def _f(x: Any) -> float:
     return v
 
 
+def _all_loops(res: dict) -> dict[str, Any]:
+    """Every adaptive loop of the run, SS-ROM and POD-ROM, by name."""
+    loops = dict(res.get("adaptive", {}))
+    if res.get("pod"):
+        loops.update(res["pod"].get("adaptive", {}))
+    return loops
+
+
 # ----------------------------------------------------------------------------- tables
 def episode_rows(res: dict) -> list[dict[str, Any]]:
     """Per-episode drag of every adaptive loop: ``loop, episode, mode, CD/CD0, reduction``.
@@ -54,9 +62,7 @@ def episode_rows(res: dict) -> list[dict[str, Any]]:
     list of dict
     """
     rows = []
-    loops = dict(res.get("adaptive", {}))
-    if res.get("pod"):
-        loops.update(res["pod"].get("adaptive", {}))
+    loops = _all_loops(res)
     for name, run in loops.items():
         for e in run["episodes"]:
             m = e["metric"]
@@ -86,9 +92,7 @@ def seed_rows(res: dict) -> list[dict[str, Any]]:
     from flowctl.cases.cylinder.study import SEED_RESULTS
 
     ours: dict[str, tuple[float, str]] = {}
-    loops = dict(res.get("adaptive", {}))
-    if res.get("pod"):
-        loops.update(res["pod"].get("adaptive", {}))
+    loops = _all_loops(res)
     for name, run in loops.items():
         ours[name] = (100 * (1 - run["best_metric"]), f"episode {run['best_index']}")
     ours["opposition K"] = (100 * (1 - res["opp_metric"][0]), f"K = {res['sweep_meta']['K']:.4g}")
@@ -198,9 +202,7 @@ def _fig_accuracy(root: Path, acc: dict, stem: str, title: str, keys: tuple[str,
 
 
 def _fig_episodes(root: Path, res: dict, cfg: dict) -> Path | None:
-    loops = dict(res.get("adaptive", {}))
-    if res.get("pod"):
-        loops.update(res["pod"].get("adaptive", {}))
+    loops = _all_loops(res)
     if not loops:
         return None
     plt = _plt()
@@ -223,9 +225,7 @@ def _fig_episodes(root: Path, res: dict, cfg: dict) -> Path | None:
 def _fig_losses(root: Path, res: dict) -> list[Path]:
     plt = _plt()
     out = []
-    loops = dict(res.get("adaptive", {}))
-    if res.get("pod"):
-        loops.update(res["pod"].get("adaptive", {}))
+    loops = _all_loops(res)
     for name, run in loops.items():
         fig, ax = plt.subplots(1, 2, figsize=(12, 4))
         for e in run["episodes"]:
@@ -242,9 +242,7 @@ def _fig_losses(root: Path, res: dict) -> list[Path]:
 
 
 def _best_loop(res: dict) -> tuple[str, dict] | None:
-    loops = dict(res.get("adaptive", {}))
-    if res.get("pod"):
-        loops.update(res["pod"].get("adaptive", {}))
+    loops = _all_loops(res)
     ok = [(n, r) for n, r in loops.items() if np.isfinite(r["best_metric"])]
     if not ok:
         return None
@@ -379,10 +377,7 @@ def write_outputs(root: Path, cfg: dict, origin: str, case: Any, res: dict) -> d
             row["up_error_node_opp"] = pa["opposition"]["node"]["rel_error"]
         rom_rows.append(row)
     wall_rows = [{"step": k, "wall_s": v} for k, v in res["step_wall"].items()]
-    loops = dict(res.get("adaptive", {}))
-    if pod:
-        loops.update(pod.get("adaptive", {}))
-    for name, run in loops.items():
+    for name, run in _all_loops(res).items():
         # the episodes' own wall times (a resumed loop reuses them)
         wall_rows.append({"step": f"adaptive loop {name}",
                           "wall_s": float(sum(e["wall_time"] for e in run["episodes"]))})
@@ -438,7 +433,7 @@ def write_outputs(root: Path, cfg: dict, origin: str, case: Any, res: dict) -> d
                             "best_index": run["best_index"], "best_metric": run["best_metric"],
                             "best_drag_reduction": 1 - run["best_metric"],
                             "deployments_run": run["deployments_run"],
-                            "wall_s": run["wall_s"]} for name, run in loops.items()},
+                            "wall_s": run["wall_s"]} for name, run in _all_loops(res).items()},
         "pod": None if not pod else {
             "r_a": pod["basis_meta"]["r_a"], "r_c": pod["basis_meta"]["r_c"],
             "n_dof": pod["basis_meta"]["n_dof"], "opinf_residual": pod["rom_meta"]["residual"],
