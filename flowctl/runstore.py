@@ -236,6 +236,30 @@ class RunStore:
         except (OSError, json.JSONDecodeError):
             return False
 
+    def log_invocation(self, wall_s: float) -> float:
+        """Record one invocation's wall time in ``data/wall_log.json``; return the total.
+
+        A resumed run adds to the log of the earlier (possibly killed) invocations on this
+        directory, so a study reports the time of all of them, as far as they finished
+        steps; a fresh run (``resume=False``) starts a new log.
+
+        Parameters
+        ----------
+        wall_s : float
+            Wall seconds of this invocation.
+
+        Returns
+        -------
+        float
+            Sum of the logged wall times, seconds.
+        """
+        path = self.root / "data" / "wall_log.json"
+        log = json.loads(path.read_text()) if self.resume and path.exists() else []
+        log.append({"wall_s": float(wall_s), "computed": len(self.computed),
+                    "reused": len(self.reused)})
+        write_json(path, log)
+        return float(sum(e["wall_s"] for e in log))
+
     def cached(self, name: str, compute: Callable[[], tuple[Mapping[str, Any], Mapping[str, Any]]],
                *, key: str = "") -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         """Return the stored step if resuming and present, else compute, store and return it.

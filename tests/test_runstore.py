@@ -72,3 +72,11 @@ def test_atomic_open_keeps_old_content_on_failure(tmp_path):
     with atomic_open(target) as fh:
         fh.write(b"new")
     assert target.read_bytes() == b"new"
+
+
+def test_log_invocation_adds_up_resumed_invocations(tmp_path):
+    assert RunStore(tmp_path).log_invocation(2.5) == 2.5
+    assert RunStore(tmp_path, resume=True).log_invocation(1.0) == 3.5
+    assert RunStore(tmp_path, resume=True).log_invocation(0.5) == 4.0
+    # a fresh (non-resumed) run starts a new log
+    assert RunStore(tmp_path).log_invocation(7.0) == 7.0

@@ -18,6 +18,7 @@ import numpy as np
 
 from flowctl.cases.blasius.base_flow import re_delta_star, x_of_re_delta_star
 from flowctl.cases.blasius.config import BlasiusConfig
+from flowctl.plots import save_figure
 
 __all__ = ["plot_transfer_functions", "plot_neutral_curve", "make_figures", "main"]
 
@@ -115,12 +116,8 @@ def plot_neutral_curve(nc: dict[str, np.ndarray], *, cfg: BlasiusConfig | None =
 
 
 def _save(fig: Any, out: Path, name: str) -> list[Path]:
-    paths = []
-    for ext in ("png", "pdf"):
-        p = out / f"{name}.{ext}"
-        fig.savefig(p, dpi=150)
-        paths.append(p)
-    return paths
+    png = save_figure(fig, out / name, dpi=150, close=False, tight=False)
+    return [png, png.with_suffix(".pdf")]
 
 
 def amplified_band(F: np.ndarray, ratio: np.ndarray) -> tuple[float, float]:

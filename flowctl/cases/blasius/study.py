@@ -553,18 +553,8 @@ def run_study(config: Any = None, out: str | os.PathLike | None = None, resume: 
     finally:
         runner.close()
     wall = time.perf_counter() - t_start
-    # the study's wall time adds up the invocations on this run directory (a resumed study
-    # reports the time of its first, killed, invocations too, as far as they finished steps)
-    log_path = root / "data" / "wall_log.json"
-    log = []
-    if resume and log_path.exists():
-        import json
-
-        log = json.loads(log_path.read_text())
-    log.append({"wall_s": wall, "computed": len(store.computed), "reused": len(store.reused)})
-    write_json(log_path, log)
     results["wall_s"] = wall
-    results["wall_total_s"] = float(sum(e["wall_s"] for e in log))
+    results["wall_total_s"] = store.log_invocation(wall)
     results["flow_time_new"] = runner.flow_time_new
     results["flow_time_all"] = runner.flow_time_all
     results["reused"] = list(store.reused)

@@ -38,7 +38,6 @@ episodes 43-68 s open loop, 105-163 s closed loop; the whole default study about
 from __future__ import annotations
 
 import copy
-import json
 import os
 import time
 from collections.abc import Callable
@@ -305,13 +304,7 @@ def run_study(config: Any = None, out: str | os.PathLike | None = None, resume: 
     finally:
         torch.set_num_threads(n_threads)
     wall = time.perf_counter() - t_start
-    log_path = root / "data" / "wall_log.json"
-    log = []
-    if resume and log_path.exists():
-        log = json.loads(log_path.read_text())
-    log.append({"wall_s": wall, "computed": len(store.computed), "reused": len(store.reused)})
-    write_json(log_path, log)
-    results.update(wall_s=wall, wall_total_s=float(sum(e["wall_s"] for e in log)),
+    results.update(wall_s=wall, wall_total_s=store.log_invocation(wall),
                    flow_time_new=S.flow_time_new, flow_time_all=S.flow_time_all,
                    reused=list(store.reused), computed=list(store.computed),
                    step_wall=dict(S.wall))
@@ -545,17 +538,12 @@ def _pipeline(cfg: dict, case: Any, S: _Steps, root: Path, resume: bool) -> dict
     res["adaptive"] = {}
     res["adaptive_status"] = "disabled in the configuration"
     if cfg["adaptive"]["enabled"]:
-        try:
-            from flowctl.design import adaptive as _adaptive  # noqa: F401
-        except ImportError as exc:
-            res["adaptive_status"] = f"skipped: flowctl.design.adaptive not available ({exc})"
-        else:
-            res["adaptive_status"] = "ran"
-            for mode in cfg["adaptive"]["modes"]:
-                log(f"adaptive loop SS-ROM, mode {mode}")
-                res["adaptive"][f"SS-ROM {mode}"] = _adaptive_run(
-                    cfg, case, S, root, resume, spec_ss, mode, cd0, y_bar, metric_of,
-                    rom_every, q_max)
+        res["adaptive_status"] = "ran"
+        for mode in cfg["adaptive"]["modes"]:
+            log(f"adaptive loop SS-ROM, mode {mode}")
+            res["adaptive"][f"SS-ROM {mode}"] = _adaptive_run(
+                cfg, case, S, root, resume, spec_ss, mode, cd0, y_bar, metric_of,
+                rom_every, q_max)
 
     # ---- 5. POD-ROM
     res["pod"] = None
@@ -569,22 +557,18 @@ def _pipeline(cfg: dict, case: Any, S: _Steps, root: Path, resume: bool) -> dict
     res["drl"] = None
     res["drl_status"] = "disabled in the configuration"
     if cfg["drl"]["enabled"]:
-        try:
-            from flowctl.cases.cylinder import study_drl
-        except ImportError as exc:
-            res["drl_status"] = f"skipped: flowctl.cases.cylinder.study_drl not available ({exc})"
-        else:
-            d = cfg["drl"]
-            log(f"DRL comparison {d['algorithms']}, {d['episodes']} episodes")
-            t0 = time.perf_counter()
-            res["drl"] = study_drl.run_drl_comparison(
-                case, algorithms=list(d["algorithms"]), episodes=int(d["episodes"]),
-                reward=d["reward"], episode_duration=float(d["episode_duration"]),
-                seed=int(d["seed"]), store=RunStore(root / "drl", resume=resume),
-                progress=progress)
-            res["drl_wall_s"] = time.perf_counter() - t0
-            res["drl_module"] = study_drl
-            res["drl_status"] = "ran"
+        from flowctl.cases.cylinder.study_drl import run_drl_comparison
+
+        d = cfg["drl"]
+        log(f"DRL comparison {d['algorithms']}, {d['episodes']} episodes")
+        t0 = time.perf_counter()
+        res["drl"] = run_drl_comparison(
+            case, algorithms=list(d["algorithms"]), episodes=int(d["episodes"]),
+            reward=d["reward"], episode_duration=float(d["episode_duration"]),
+            seed=int(d["seed"]), store=RunStore(root / "drl", resume=resume),
+            progress=progress)
+        res["drl_wall_s"] = time.perf_counter() - t0
+        res["drl_status"] = "ran"
     return res
 
 
@@ -785,11 +769,6 @@ def _pod_part(cfg: dict, case: Any, S: _Steps, root: Path, resume: bool, unc: di
     acc["up_mean"] = up_mean
     out["accuracy"] = acc
     if pc["adaptive"] and node is not None:
-        try:
-            from flowctl.design import adaptive as _adaptive  # noqa: F401
-        except ImportError as exc:
-            out["adaptive_status"] = f"skipped: flowctl.design.adaptive not available ({exc})"
-            return out
         m_opp = metric_of(opp)[0]
         spec = {"name": "POD-ROM", "model": node, "state": lambda a: pod_q(pod_trunc(a)),
                 "C_fb": C_fb, "C_perf": C_perf, "d0": d0, "unc": unc, "prefix": "pod",

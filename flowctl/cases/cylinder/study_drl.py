@@ -30,6 +30,7 @@ from flowctl._validation import nonneg_int, positive
 from flowctl.cases.cylinder.config import REWARDS, CylinderConfig
 from flowctl.cases.cylinder.env import CylinderEnv
 from flowctl.design.drl import SAC, TD3
+from flowctl.plots import save_figure
 from flowctl.runstore import RunStore, config_key
 
 __all__ = ["run_drl_comparison", "drl_figures", "ALGORITHMS"]
@@ -327,9 +328,5 @@ def drl_figures(result: Mapping[str, Any], out_dir: str | os.PathLike) -> list[P
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=8)
     fig.tight_layout()
-    paths = []
-    for ext in ("png", "pdf"):
-        p = out / f"drl_training.{ext}"
-        fig.savefig(p, dpi=150)
-        paths.append(p)
-    return paths
+    png = save_figure(fig, out / "drl_training", dpi=150, close=False, tight=False)
+    return [png, png.with_suffix(".pdf")]

@@ -339,9 +339,11 @@ def write_outputs(root: Path, cfg: dict, origin: str, case: Any, res: dict) -> d
     if res.get("pod"):
         figs["pod"] = _fig_pod(root, res["pod"])
     drl_figs: list[Path] = []
-    if res.get("drl") and res.get("drl_module") is not None:
+    if res.get("drl"):
+        from flowctl.cases.cylinder.study_drl import drl_figures
+
         try:
-            got = res["drl_module"].drl_figures(res["drl"], root / "figures")
+            got = drl_figures(res["drl"], root / "figures")
             drl_figs = [Path(p) for p in (got.values() if isinstance(got, dict) else got or [])]
         except Exception as exc:  # noqa: BLE001 - a figure failure must not lose the study
             res["drl_status"] = f"ran; figures failed: {type(exc).__name__}: {exc}"

@@ -67,24 +67,24 @@ def ss_layout(components: str = "u") -> dict[str, Any]:
     base = n47 * (2 if components == "uv" else 1)
     i_up = _match(pts, PERFORMANCE_SENSORS)
     i_u = _match(pts, CONTROL_SENSORS)
-    augmented = []
+    augmented: list[str] = []
     r = base
-    idx_u = []
-    for k, i in enumerate(i_u):
-        if i is None:
-            idx_u.append(r)
-            augmented.append(f"u{k + 1}")
-            r += 1
-        else:
-            idx_u.append(i)
-    idx_up = []
-    for k, i in enumerate(i_up):
-        if i is None:
-            idx_up.append(r)
-            augmented.append(f"up{k + 1}")
-            r += 1
-        else:
-            idx_up.append(i)
+
+    def place(found: list, label: str) -> list[int]:
+        """State index of each sensor: its grid point, or a new state appended for it."""
+        nonlocal r
+        idx = []
+        for k, i in enumerate(found):
+            if i is None:
+                idx.append(r)
+                augmented.append(f"{label}{k + 1}")
+                r += 1
+            else:
+                idx.append(i)
+        return idx
+
+    idx_u = place(i_u, "u")
+    idx_up = place(i_up, "up")
     C_fb = np.zeros((2, r))
     C_fb[0, idx_u[0]], C_fb[0, idx_u[1]] = 1.0, -1.0
     C_fb[1, idx_u[2]], C_fb[1, idx_u[3]] = 1.0, -1.0
