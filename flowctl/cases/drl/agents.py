@@ -408,6 +408,11 @@ def _sb3_chunk(env: CFDClock, algo: str, hp: Mapping[str, Any], seed: int, start
     wrapped = EpisodeSeeds(env, seed, start)
     kw = sb3_kwargs(algo, hp)
     model = cls("MlpPolicy", wrapped, seed=seed, device="cpu", **kw)
+    # a logger of our own: without one, every learn() makes a directory under the system's
+    # temporary folder (SB3-<date>) that nothing removes; the study keeps its own records
+    from stable_baselines3.common.logger import Logger
+
+    model.set_logger(Logger(folder=None, output_formats=[]))
     side: dict[str, Any] = {"best_return": -math.inf, "best_actor": None, "best_episode": -1}
     if start > 0:
         p = torch.load(ckpt_in, map_location="cpu", weights_only=False)

@@ -57,3 +57,16 @@ def test_ours_resumes_a_chunk_killed_midway(tmp_path):
     assert res.rows["returns"] == whole.rows["returns"]
     assert res.clock["cfd_units"] == 2 * N          # only the two missing episodes ran
     assert not (root / "ep0003_work.pt").exists()
+
+
+def test_sb3_chunk_leaves_no_log_directory(tmp_path, monkeypatch):
+    # stable-baselines3 makes an SB3-<date> folder in the temporary directory on every
+    # learn() unless it is given a logger; 2400 chunks of the drl preset would leave as many
+    pytest.importorskip("stable_baselines3")
+    import tempfile
+
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp))
+    _chunk("sb3", "td3", 0, 1, tmp_path / "run")
+    assert list(tmp.iterdir()) == []
