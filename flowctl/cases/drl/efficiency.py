@@ -27,7 +27,7 @@ import numpy as np
 from flowctl._validation import as_finite_array, finite_real, positive
 
 __all__ = ["best_so_far", "units_to_reach", "run_curve", "group_curves", "cylinder_methods",
-           "efficiency_table", "NOT_REACHED"]
+           "efficiency_table", "best_drl", "efficiency_ratio", "NOT_REACHED"]
 
 NOT_REACHED = "not reached"
 
@@ -198,8 +198,75 @@ def cylinder_methods(run_dir: str | Path) -> dict[str, Any]:
             "episode_duration": dur, "source": str(root)}
 
 
+def best_drl(groups: Mapping[str, Mapping[str, Any]]) -> tuple[str, float] | None:
+    """The DRL method with the largest best drag reduction (median over its seeds).
+
+    Parameters
+    ----------
+    groups : mapping
+        DRL method label -> :func:`group_curves` output.
+
+    Returns
+    -------
+    (str, float) or None
+        Its label and that median (fraction); None when no method has a finite one.
+    """
+    best: tuple[str, float] | None = None
+    for label, g in groups.items():
+        finals = [float(x) for x in g["final_best"] if math.isfinite(float(x))]
+        if not finals:
+            continue
+        v = float(np.median(finals))
+        if best is None or v > best[1]:
+            best = (label, v)
+    return best
+
+
+def efficiency_ratio(rows: Sequence[Mapping[str, Any]], cylinder: Mapping[str, Any] | None,
+                     drl_best: tuple[str, float] | None) -> dict[str, Any] | None:
+    """How many times fewer CFD time units the adaptive loop needs for the best DRL result.
+
+    Parameters
+    ----------
+    rows : sequence of mapping
+        :func:`efficiency_table` output computed with ``best_drl = drl_best[1]`` (it holds
+        the column ``cfd_units_to_best_drl``).
+    cylinder : mapping or None
+        :func:`cylinder_methods` output.
+    drl_best : (str, float) or None
+        :func:`best_drl` output.
+
+    Returns
+    -------
+    dict or None
+        ``best_drl_method``, ``best_drl_drag_reduction`` (fraction), ``drl_cfd_units`` (that
+        method's median units to reach it), ``adaptive_method`` and ``adaptive_cfd_units``
+        (the adaptive loop that reaches it first, or None when none does) and ``ratio``
+        (``drl_cfd_units / adaptive_cfd_units``, None when the loop does not reach it).
+        None without a cylinder run or a DRL result.
+    """
+    if cylinder is None or drl_best is None:
+        return None
+    by = {r["method"]: r for r in rows}
+    drl_units = by[drl_best[0]]["cfd_units_to_best_drl"]
+    adaptive = [(float(by[n]["cfd_units_to_best_drl"]), n)
+                for n, c in cylinder["methods"].items()
+                if c["kind"] == "adaptive" and by[n]["cfd_units_to_best_drl"] != NOT_REACHED]
+    out: dict[str, Any] = {"best_drl_method": drl_best[0],
+                           "best_drl_drag_reduction": drl_best[1],
+                           "drl_cfd_units": None if drl_units == NOT_REACHED else drl_units,
+                           "adaptive_method": None, "adaptive_cfd_units": None, "ratio": None}
+    if adaptive:
+        units, name = min(adaptive)
+        out["adaptive_method"], out["adaptive_cfd_units"] = name, units
+        if out["drl_cfd_units"] is not None and units > 0:
+            out["ratio"] = float(out["drl_cfd_units"]) / units
+    return out
+
+
 def efficiency_table(groups: Mapping[str, Mapping[str, Any]], cylinder: Mapping[str, Any] | None,
-                     thresholds: Sequence[float]) -> list[dict[str, Any]]:
+                     thresholds: Sequence[float], best_drl: float | None = None
+                     ) -> list[dict[str, Any]]:
     """One row per method: CFD time units to reach each threshold and the adaptive best.
 
     Parameters
@@ -211,12 +278,16 @@ def efficiency_table(groups: Mapping[str, Mapping[str, Any]], cylinder: Mapping[
         :func:`cylinder_methods` output.
     thresholds : sequence of float
         The fixed thresholds (fractions).
+    best_drl : float or None
+        The best DRL result (:func:`best_drl`; ``groups`` computed with it as a threshold
+        too): adds the column ``cfd_units_to_best_drl``.
 
     Returns
     -------
     list of dict
         ``method``, ``seeds``, ``best_drag_reduction_pct`` (median over seeds of the best
-        reached), ``cfd_units_to_<p>pct`` per threshold and ``cfd_units_to_adaptive_best``:
+        reached), ``cfd_units_to_<p>pct`` per threshold, ``cfd_units_to_adaptive_best`` and
+        ``cfd_units_to_best_drl``:
         the median over seeds of the CFD time units (a number) or ``'not reached'``; the
         cylinder study's methods with one "seed".
     """
@@ -225,6 +296,8 @@ def efficiency_table(groups: Mapping[str, Mapping[str, Any]], cylinder: Mapping[
     cols = [(f"cfd_units_to_{100 * th:g}pct", th) for th in thresholds]
     if adaptive_best is not None:
         cols.append(("cfd_units_to_adaptive_best", adaptive_best))
+    if best_drl is not None:
+        cols.append(("cfd_units_to_best_drl", finite_real(best_drl, "best_drl")))
     rows = []
     for label, g in groups.items():
         row: dict[str, Any] = {"method": label, "seeds": len(g["final_best"]),

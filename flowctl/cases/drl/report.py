@@ -12,7 +12,9 @@ import numpy as np
 from flowctl.cases.drl.config import run_names
 from flowctl.cases.drl.efficiency import (
     NOT_REACHED,
+    best_drl,
     cylinder_methods,
+    efficiency_ratio,
     efficiency_table,
     group_curves,
     run_curve,
@@ -289,7 +291,14 @@ def write_outputs(root: Path, cfg: dict, origin: str, case: Any, res: Any, info:
     all_th = thresholds + ([best] if best is not None else [])
     groups = {label: group_curves([data["runs"][t]["curve"] for t in tags], all_th)
               for label, tags in data["methods"].items()}
-    table = efficiency_table(groups, cyl, thresholds)
+    # the toolbox's goal: the best DRL result reached with 20x fewer CFD units by the loop
+    top = best_drl(groups)
+    if top is not None:
+        groups = {label: group_curves([data["runs"][t]["curve"] for t in tags],
+                                      all_th + [top[1]])
+                  for label, tags in data["methods"].items()}
+    table = efficiency_table(groups, cyl, thresholds, None if top is None else top[1])
+    ratio = efficiency_ratio(table, cyl, top)
     cmp_rows = compare_rows(data, cfg)
     spd = speed_rows(data)
     tables = root / "tables"
@@ -309,7 +318,7 @@ def write_outputs(root: Path, cfg: dict, origin: str, case: Any, res: Any, info:
         "sustained_window": [ev["t0"], ev["duration"]],
         "episodes": tr["episodes"], "episode_duration": tr["episode_duration"],
         "seeds": tr["seeds"], "sample_efficiency": table,
-        "sample_efficiency_thresholds": thresholds,
+        "sample_efficiency_thresholds": thresholds, "sample_efficiency_ratio": ratio,
         "adaptive_best_drag_reduction": None if cyl is None else cyl["adaptive_best"],
         "cylinder_run": None if cyl is None else {"source": cyl["source"], "grid": cyl["grid"],
                                                   "episode_duration": cyl["episode_duration"]},
@@ -352,12 +361,26 @@ def write_outputs(root: Path, cfg: dict, origin: str, case: Any, res: Any, info:
                                         "comparable."))
     goals = ", ".join(f"{100 * th:g} %" for th in thresholds)
     if best is not None:
-        goals += f" and the adaptive loop's best ({100 * best:.3g} %)"
+        goals += f", the adaptive loop's best ({100 * best:.3g} %)"
+    if top is not None:
+        goals += f" and the best DRL result ({top[0]}: {100 * top[1]:.3g} %)"
     R.table(table, caption=f"CFD time units each method needs to reach {goals} of sustained "
                            "drag reduction (DRL: training units, median over seeds, "
                            f"'{NOT_REACHED}' when fewer than half the seeds reach it; adaptive "
                            "loop and CFD-side search: their design units, start-up runs "
                            "included).")
+    if ratio is not None:
+        if ratio["ratio"] is not None:
+            R.text(f"The best DRL result, {100 * ratio['best_drl_drag_reduction']:.3g} % "
+                   f"({ratio['best_drl_method']}, median over seeds), took "
+                   f"{ratio['drl_cfd_units']:.0f} CFD time units; the adaptive loop "
+                   f"({ratio['adaptive_method']}) reached it in "
+                   f"{ratio['adaptive_cfd_units']:.0f}: {ratio['ratio']:.1f} times fewer "
+                   "(the toolbox's goal: at least 20).")
+        else:
+            R.text(f"No adaptive loop of the cylinder run reached the best DRL result, "
+                   f"{100 * ratio['best_drl_drag_reduction']:.3g} % "
+                   f"({ratio['best_drl_method']}, median over seeds).")
     R.heading("Learning curves, ours and stable-baselines3")
     R.figure(fig_l, "Normalised return and episode-mean drag per training episode: median "
                     "over seeds (solid: ours, dashed: SB3), band: seed range.")

@@ -13,8 +13,10 @@ from gymnasium import spaces
 from flowctl.cases.drl.agents import CFDClock, EpisodeSeeds
 from flowctl.cases.drl.efficiency import (
     NOT_REACHED,
+    best_drl,
     best_so_far,
     cylinder_methods,
+    efficiency_ratio,
     efficiency_table,
     group_curves,
     run_curve,
@@ -120,6 +122,37 @@ def test_cylinder_methods_and_table(tmp_path):
     assert rows["ss-rom_open_loop"]["cfd_units_to_4pct"] == 120.0
     assert rows["linear law (CFD search)"]["cfd_units_to_2pct"] == 330.0
     assert rows["linear law (CFD search)"]["cfd_units_to_4pct"] == NOT_REACHED
+
+
+def test_best_drl_result_and_the_adaptive_loops_ratio(tmp_path):
+    # two DRL methods; the better one's seeds reach their median best (0.03) at 900 and 1350
+    # units (median 1350: the third seed never does); the loop reaches 0.03 at 120 units
+    cyl = cylinder_methods(_cylinder_run(tmp_path))
+    u = [450.0, 900.0, 1350.0]
+    td3 = [{"units": u, "best": [0.0, 0.01, 0.01]}]
+    sac = [{"units": u, "best": [0.01, 0.03, 0.03]}, {"units": u, "best": [0.0, 0.02, 0.04]},
+           {"units": u, "best": [0.0, 0.01, 0.02]}]
+    groups = {"TD3 (ours)": group_curves(td3, [0.02]), "SAC (ours)": group_curves(sac, [0.02])}
+    top = best_drl(groups)
+    assert top == ("SAC (ours)", pytest.approx(0.03))
+    groups = {"TD3 (ours)": group_curves(td3, [0.02, top[1]]),
+              "SAC (ours)": group_curves(sac, [0.02, top[1]])}
+    rows = efficiency_table(groups, cyl, [0.02], top[1])
+    by = {r["method"]: r for r in rows}
+    assert by["SAC (ours)"]["cfd_units_to_best_drl"] == 1350.0
+    assert by["TD3 (ours)"]["cfd_units_to_best_drl"] == NOT_REACHED
+    assert by["ss-rom_open_loop"]["cfd_units_to_best_drl"] == 120.0
+    assert by["linear law (CFD search)"]["cfd_units_to_best_drl"] == 330.0
+    r = efficiency_ratio(rows, cyl, top)
+    assert r["adaptive_method"] == "ss-rom_open_loop" and r["adaptive_cfd_units"] == 120.0
+    assert r["drl_cfd_units"] == 1350.0 and r["ratio"] == pytest.approx(1350.0 / 120.0)
+    # a DRL result the loop never reaches: no ratio; no cylinder run: nothing to compare
+    high = ("SAC (ours)", 0.05)
+    rows = efficiency_table({"SAC (ours)": group_curves(sac, [0.05])}, cyl, [0.02], 0.05)
+    r = efficiency_ratio(rows, cyl, high)
+    assert r["ratio"] is None and r["adaptive_method"] is None
+    assert efficiency_ratio(rows, None, high) is None
+    assert best_drl({}) is None
 
 
 def test_cylinder_methods_on_a_real_cylinder_run(cylinder_quick_run):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 pytest.importorskip("stable_baselines3")
@@ -79,7 +80,13 @@ def test_report_reads_a_cylinder_run(quick_run, cylinder_quick_run, tmp_path):
     best = max(v["best_drag_reduction"] for v in cyl_metrics["adaptive"].values())
     assert m["adaptive_best_drag_reduction"] == best
     for row in rows.values():
-        assert {"cfd_units_to_2pct", "cfd_units_to_4pct", "cfd_units_to_adaptive_best"} <= set(row)
+        assert {"cfd_units_to_2pct", "cfd_units_to_4pct", "cfd_units_to_adaptive_best",
+                "cfd_units_to_best_drl"} <= set(row)
+    ratio = m["sample_efficiency_ratio"]
+    top = max(m["methods"], key=lambda k: np.median(m["methods"][k]["final_best"]))
+    assert ratio["best_drl_method"] == top
+    assert ratio["best_drl_drag_reduction"] == pytest.approx(
+        np.median(m["methods"][top]["final_best"]))
     for tag, run in full["runs"].items():
         assert m["runs"][tag]["returns"] == run["returns"], tag
     text = (work / "report.md").read_text()
