@@ -28,9 +28,12 @@ study-cylinder: venv
 study-cylinder-quick: venv
 	$(BIN)/flowctl study cylinder --config quick --out runs/cylinder-quick
 
+# the DRL study beside the adaptive loop and the CFD-side search of a cylinder study on the
+# same grid and sustained window (the cylinder 'tiny' preset); both resume
 .PHONY: study-drl
 study-drl: venv
-	$(BIN)/flowctl study drl --out runs/drl --resume
+	$(BIN)/flowctl study cylinder --config tiny --out runs/cylinder-tiny --resume
+	$(BIN)/flowctl study drl --out runs/drl --resume --set compare.cylinder_run=runs/cylinder-tiny
 
 bench: venv
 	for f in benchmarks/bench_*.py; do $(BIN)/python $$f || exit 1; done

@@ -1,8 +1,10 @@
 """Command line: ``flowctl study NAME [--config FILE|PRESET] [--out DIR] [--resume]
-[--executor local|dask] [--scheduler ADDR] [--workers N]``.
+[--executor local|dask] [--scheduler ADDR] [--workers N] [--set KEY=VALUE ...]``.
 
 ``--executor``, ``--scheduler`` and ``--workers`` override the ``[run]`` table of the
-configuration (``--scheduler`` alone implies ``--executor dask``). A user error (bad flag,
+configuration (``--scheduler`` alone implies ``--executor dask``); ``--set table.key=VALUE``
+(repeatable) any key, VALUE read as a TOML value (``3``, ``1e-4``, ``true``, ``[0, 1]``,
+``"text"``) or else taken as text, and checked like the key in a file. A user error (bad flag,
 bad configuration, unknown preset, unusable output directory, unreachable scheduler) is
 one line on stderr and exit code 2, before anything is written.
 """
@@ -43,6 +45,21 @@ def _scheduler(text: str) -> str:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
+def _setting(text: str) -> tuple[list[str], Any]:
+    """``'table.key=VALUE'`` -> (``['table', 'key']``, VALUE parsed as TOML, else text)."""
+    import tomllib
+
+    key, sep, raw = text.partition("=")
+    parts = key.strip().split(".")
+    if not sep or len(parts) < 2 or not all(p.strip() for p in parts):
+        raise argparse.ArgumentTypeError(f"must be table.key=VALUE, got {text!r}")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()     # bare text, e.g. a path
+    return [p.strip() for p in parts], value
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Return the argument parser of the ``flowctl`` command.
 
@@ -66,6 +83,10 @@ def build_parser() -> argparse.ArgumentParser:
                             "local cluster); implies --executor dask")
     study.add_argument("--workers", type=_workers, default=None, metavar="N",
                        help="worker processes (local, or the local Dask cluster)")
+    study.add_argument("--set", type=_setting, action="append", default=[], dest="settings",
+                       metavar="KEY=VALUE",
+                       help="set one configuration key, e.g. --set "
+                            "compare.cylinder_run=runs/cylinder-tiny (repeatable)")
     return parser
 
 
@@ -80,13 +101,25 @@ def overrides(args: argparse.Namespace) -> dict[str, Any]:
     Returns
     -------
     dict
-        ``{'run': {...}}`` or ``{}`` when no flag is given.
+        ``{'run': {...}, ...}`` (the ``--set`` keys merged with the ``[run]`` flags, the
+        flags last) or ``{}`` when no flag is given.
 
     Raises
     ------
     ValueError
-        ``--scheduler ADDR`` together with ``--executor local``.
+        ``--scheduler ADDR`` together with ``--executor local``; a ``--set`` key given
+        twice, or both as a table and as a value.
     """
+    out: dict[str, Any] = {}
+    for parts, value in getattr(args, "settings", []) or []:
+        node = out
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+            if not isinstance(node, dict):
+                raise ValueError(f"--set {'.'.join(parts)}: {p!r} is set as a value")
+        if parts[-1] in node:
+            raise ValueError(f"--set {'.'.join(parts)} is given twice")
+        node[parts[-1]] = value
     run: dict[str, Any] = {}
     if args.scheduler is not None:
         if args.scheduler and args.executor == "local":
@@ -99,7 +132,11 @@ def overrides(args: argparse.Namespace) -> dict[str, Any]:
         run["scheduler"] = args.scheduler
     if args.workers is not None:
         run["workers"] = args.workers
-    return {"run": run} if run else {}
+    if run:
+        if not isinstance(out.setdefault("run", {}), dict):
+            raise ValueError("--set run=... conflicts with the [run] flags")
+        out["run"].update(run)
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -69,6 +69,14 @@ def _cases(tmp):
         (["study", "pipe", "--out", out], "pipe"),
         (["study", "blasius", "--out", out, "--bogus"], "--bogus"),
         (["study", "cylinder", "--out", out, "--workers", "65"], "run.workers"),
+        (base + ["--set", "era.stride"], "--set"),
+        (base + ["--set", "stride=3"], "--set"),
+        (base + ["--set", "era..stride=3"], "--set"),
+        (base + ["--set", "era.stride=-3"], "era.stride"),
+        (base + ["--set", "era.stride=nan"], "era.stride"),
+        (base + ["--set", "era.stridez=3"], "era.stridez"),
+        (base + ["--set", "era.stride=3", "--set", "era.stride=4"], "given twice"),
+        (base + ["--set", "era.n_states=sixty"], "era.n_states"),
         ([], "command"),
     ]
 
@@ -108,6 +116,23 @@ def test_flags_override_the_run_table(tmp_path, capsys, no_run):
     assert cli.main(["study", "blasius", "--out", str(tmp_path / "c")]) == 0
     cfg = no_run[-1][0][0]
     assert cfg["run"]["executor"] == "local" and cfg["run"]["workers"] == 2
+
+
+def test_set_changes_any_key_as_a_file_would(tmp_path, capsys, no_run):
+    # TOML values (number, list, boolean), bare text, and the [run] flags beside --set
+    assert cli.main(["study", "blasius", "--config", "quick", "--out", str(tmp_path / "a"),
+                     "--set", "era.stride=7", "--set", "baseline.orders=[0, 1]",
+                     "--set", "sensor.enabled=false", "--set", "run.workers=3",
+                     "--workers", "1"]) == 0
+    (cfg, origin, _), _, _ = no_run[-1]
+    assert cfg["era"]["stride"] == 7 and cfg["baseline"]["orders"] == [0, 1]
+    assert cfg["sensor"]["enabled"] is False
+    assert cfg["run"]["workers"] == 1           # the flag wins over --set run.workers
+    assert cfg["era"]["n_states"] == 60         # the rest of the preset is still there
+    assert "era.stride=7" in origin
+    assert cli.main(["study", "cylinder", "--config", "quick", "--out", str(tmp_path / "b"),
+                     "--set", "flow.cache_dir=some/dir"]) == 0
+    assert no_run[-1][0][0]["flow"]["cache_dir"] == "some/dir"
 
 
 @pytest.mark.parametrize("exc, code, text", [

@@ -87,6 +87,23 @@ def test_presets_load_and_default_preset_equals_defaults():
     assert case_d.h_body == 0.05 and case_d.dt == 0.009
 
 
+def test_tiny_preset_is_the_default_on_the_drl_studys_grid_and_window():
+    from flowctl.cases.drl.config import load_study_config as drl_config
+
+    cfg_t, _, case_t = study.load_study_config("tiny")
+    cfg_d, _, _ = study.load_study_config("default")
+    changed = {(t, k) for t in cfg_d for k in cfg_d[t] if cfg_t[t][k] != cfg_d[t][k]}
+    # the grid, and the ROM sampling that must be a multiple of its control period
+    assert changed == {("flow", "preset"), ("rom", "sample_dt")}
+    assert cfg_t["rom"]["sample_dt"] == 2 * case_t.control_period
+    drl, _, drl_case = drl_config("default")
+    assert drl["flow"]["preset"] == cfg_t["flow"]["preset"] == "tiny"
+    # the adaptive episodes' sustained window is the DRL evaluations' window after switch-on
+    ep = cfg_t["episode"]
+    assert (ep["sustained_t0"] - ep["t_on"], ep["sustained_t1"] - ep["t_on"]) == (
+        drl["evaluation"]["t0"], drl["evaluation"]["duration"])
+
+
 # ----------------------------------------------------------------------------- building blocks
 def test_ss_layout_sensors_on_and_off_the_grid():
     from flowctl.cases.cylinder.geometry import (
