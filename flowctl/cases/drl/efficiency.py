@@ -211,8 +211,14 @@ def best_drl(groups: Mapping[str, Mapping[str, Any]]) -> tuple[str, float] | Non
     (str, float) or None
         Its label and that median (fraction); None when no method has a finite one.
     """
+    if not isinstance(groups, Mapping):
+        raise TypeError(f"groups must be a mapping of method label to group_curves output, "
+                        f"got {type(groups).__name__}")
     best: tuple[str, float] | None = None
     for label, g in groups.items():
+        if not isinstance(g, Mapping) or "final_best" not in g:
+            raise ValueError(f"groups[{label!r}] must be a group_curves output (with "
+                             "'final_best')")
         finals = [float(x) for x in g["final_best"] if math.isfinite(float(x))]
         if not finals:
             continue
@@ -247,7 +253,17 @@ def efficiency_ratio(rows: Sequence[Mapping[str, Any]], cylinder: Mapping[str, A
     """
     if cylinder is None or drl_best is None:
         return None
+    if not isinstance(drl_best, tuple) or len(drl_best) != 2 or not isinstance(drl_best[0],
+                                                                                str):
+        raise TypeError(f"drl_best must be a (label, drag reduction) pair, got {drl_best!r}")
+    finite_real(drl_best[1], "drl_best[1]")
     by = {r["method"]: r for r in rows}
+    names = [drl_best[0]] + [n for n, c in cylinder["methods"].items()
+                             if c["kind"] == "adaptive"]
+    for n in names:
+        if "cfd_units_to_best_drl" not in by.get(n, {}):
+            raise ValueError(f"rows must hold a row for {n!r} with 'cfd_units_to_best_drl' "
+                             "(efficiency_table with best_drl)")
     drl_units = by[drl_best[0]]["cfd_units_to_best_drl"]
     adaptive = [(float(by[n]["cfd_units_to_best_drl"]), n)
                 for n, c in cylinder["methods"].items()

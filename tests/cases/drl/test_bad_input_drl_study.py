@@ -19,6 +19,9 @@ from flowctl.cases.drl import tasks as T
 from tests.bad_input import check, table, uncovered
 
 NAN = float("nan")
+#: a cylinder run with one adaptive loop (the shape cylinder_methods returns)
+_CYL = {"methods": {"ss-rom_open_loop": {"kind": "adaptive", "units": [1.0], "best": [0.01]}},
+        "adaptive_best": 0.01}
 
 
 class _Env(gym.Env):
@@ -53,6 +56,16 @@ EFFICIENCY = [
     ("cylinder_methods", lambda: E.cylinder_methods("no/such/run"), ValueError, "run_dir"),
     ("efficiency_table", lambda: E.efficiency_table({}, None, [NAN]), ValueError,
      r"thresholds\[0\]"),
+    ("efficiency_table", lambda: E.efficiency_table({}, None, [0.02], NAN), ValueError,
+     "best_drl"),
+    ("best_drl", lambda: E.best_drl([1, 2]), TypeError, "groups"),
+    ("best_drl", lambda: E.best_drl({"SAC": {"median": []}}), ValueError, "groups"),
+    ("efficiency_ratio", lambda: E.efficiency_ratio([], _CYL, ["SAC", 0.1]), TypeError,
+     "drl_best"),
+    ("efficiency_ratio", lambda: E.efficiency_ratio([], _CYL, ("SAC", NAN)), ValueError,
+     r"drl_best\[1\]"),
+    ("efficiency_ratio", lambda: E.efficiency_ratio([], _CYL, ("SAC", 0.1)), ValueError,
+     "rows"),
 ]
 
 TASKS = [
