@@ -224,7 +224,7 @@ def _fig_efficiency(root: Path, groups: dict, cyl: dict | None, thresholds: list
 
     from flowctl.plots import save_figure
 
-    fig, ax = plt.subplots(figsize=(7.5, 4.6))
+    fig, ax = plt.subplots(figsize=(10.0, 4.6))
     for label, g in groups.items():
         st = _style(label)
         if "sensors" in label:
@@ -247,12 +247,23 @@ def _fig_efficiency(root: Path, groups: dict, cyl: dict | None, thresholds: list
     if cyl is not None and cyl["adaptive_best"] is not None:
         ax.axhline(100 * cyl["adaptive_best"], color="0.3", lw=0.9, ls="--",
                    label="adaptive loop's best")
+    # the axis follows the medians and the loops, not the seed bands: one seed's early
+    # policy can raise the drag by tens of % and would squeeze every curve into a line
+    lines = [100 * v for g in groups.values() for v in g["median"] if math.isfinite(v)]
+    if cyl is not None:
+        lines += [100 * v for c in cyl["methods"].values() for v in c["best"]
+                  if math.isfinite(v)]
+    if lines:
+        lo, hi = min(min(lines), 0.0), max(max(lines), *(100 * th for th in thresholds), 0.0)
+        pad = 0.1 * (hi - lo) + 0.5
+        ax.set_ylim(lo - pad, hi + pad)
     ax.set_xscale("log")
     ax.set_xlabel("CFD time units consumed (D/U; training episodes, log)")
     ax.set_ylabel("best sustained drag reduction so far (%)")
     ax.set_title("sample efficiency (DRL: median over seeds, band: seed range)", fontsize=10)
     ax.grid(True, alpha=0.3, which="both")
-    ax.legend(fontsize=6.5, loc="best")
+    # beside the axes: inside, a dozen entries hide the curves they name
+    ax.legend(fontsize=6.5, loc="center left", bbox_to_anchor=(1.01, 0.5))
     fig.tight_layout()
     return save_figure(fig, root / "figures" / "sample_efficiency", dpi=130)
 
@@ -348,7 +359,8 @@ def write_outputs(root: Path, cfg: dict, origin: str, case: Any, res: Any, info:
            f"{ev['duration']:g} over that of no control (C_D0 = {data['cd0']:.4f}) gives the "
            f"drag reduction. CFD time units on the x axis are the training episodes' only.")
     R.heading("Sample efficiency")
-    R.figure(fig_e, "Best sustained drag reduction against CFD time units consumed.")
+    R.figure(fig_e, "Best sustained drag reduction against CFD time units consumed (DRL: "
+                    "median over seeds, band: seed range, cut at the axis).")
     if cyl is None:
         R.text("No cylinder study run directory configured (compare.cylinder_run): the "
                "adaptive loop and the CFD-side search are not in the figure and table.")
