@@ -300,14 +300,17 @@ def write_outputs(root: Path, cfg: dict, origin: str, case: Any, res: Any, info:
     # which every method reaches at once; a falsy test would drop it from the groups only)
     best = None if cyl is None else cyl["adaptive_best"]
     all_th = thresholds + ([best] if best is not None else [])
-    groups = {label: group_curves([data["runs"][t]["curve"] for t in tags], all_th)
-              for label, tags in data["methods"].items()}
-    # the toolbox's goal: the best DRL result reached with 20x fewer CFD units by the loop
+
+    def seed_groups(ths: list[float]) -> dict[str, Any]:
+        return {label: group_curves([data["runs"][t]["curve"] for t in tags], ths)
+                for label, tags in data["methods"].items()}
+
+    # the toolbox's goal: the best DRL result reached with 20x fewer CFD units by the loop;
+    # that result is a threshold too, known only once the groups' seed medians are
+    groups = seed_groups(all_th)
     top = best_drl(groups)
     if top is not None:
-        groups = {label: group_curves([data["runs"][t]["curve"] for t in tags],
-                                      all_th + [top[1]])
-                  for label, tags in data["methods"].items()}
+        groups = seed_groups(all_th + [top[1]])
     table = efficiency_table(groups, cyl, thresholds, None if top is None else top[1])
     ratio = efficiency_ratio(table, cyl, top)
     cmp_rows = compare_rows(data, cfg)
