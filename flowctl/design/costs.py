@@ -191,8 +191,16 @@ def blasius_cost(u_p: Any, dt: float, *, period: Any, n_periods: int = 4, alpha:
 
 
 def wake_cost(u_p1: Any, u_p2: Any, dt: float, t0: float | None = None, *,
-              t_first: float = 0.0, reduction: str = "sum") -> torch.Tensor:
+              t_first: float = 0.0, reduction: str = "sum",
+              centered: bool = False) -> torch.Tensor:
     """The paper's wake cost ``J = int_{t0}^{t_end} (u_p1^2 + u_p2^2) dt`` (trapezoidal).
+
+    With ``centered`` each signal is taken about its own mean over the window,
+    ``J = int (u_p1 - <u_p1>)^2 + (u_p2 - <u_p2>)^2 dt`` with ``<.>`` the same trapezoidal
+    average: the fluctuation only. The paper's signals are velocities minus the
+    *uncontrolled* mean, so its cost also charges a control that moves the mean wake (e.g.
+    the steady symmetric flow, the drag's physical limit, has no shedding but a nonzero
+    paper cost); the centred cost is zero for any steady flow.
 
     Parameters
     ----------
@@ -206,6 +214,8 @@ def wake_cost(u_p1: Any, u_p2: Any, dt: float, t0: float | None = None, *,
         Time of the first sample (default 0; e.g. ``res.t[0]``).
     reduction : {'sum', 'none'}, optional
         Sum over the leading dimensions (default) or keep them.
+    centered : bool, optional
+        Subtract each signal's window mean first (default False: the paper's cost).
 
     Returns
     -------
@@ -233,6 +243,12 @@ def wake_cost(u_p1: Any, u_p2: Any, dt: float, t0: float | None = None, *,
     if not 0 <= i0 <= n_t - 2:
         raise ValueError(f"t0={t0} must lie in [t_first, last sample) of the signals")
     w = window_weights(n_t, dt, torch.tensor(n_t - 1 - i0)).to(u1.dtype)
+    if not isinstance(centered, (bool, np.bool_)):
+        raise TypeError(f"centered must be a bool, got {type(centered).__name__}")
+    if centered:
+        span = w.sum()
+        u1 = u1 - (w * u1).sum(-1, keepdim=True) / span
+        u2 = u2 - (w * u2).sum(-1, keepdim=True) / span
     J = (w * (u1 * u1 + u2 * u2)).sum(-1)
     return J.sum() if reduction == "sum" else J
 

@@ -129,7 +129,12 @@ DEFAULTS: dict[str, Any] = {
                  # held-out early stopping of the ROM update (0 = the 15 % rule) and an
                  # ensemble of NODEs whose disagreement penalises the policy (1 = one model);
                  # off: not yet shown to raise the drag reduction in CFD
-                 "validation": 0.0, "patience": 0, "ensemble": 1, "disagreement_weight": 0.0},
+                 "validation": 0.0, "patience": 0, "ensemble": 1, "disagreement_weight": 0.0,
+                 # the policy's cost on the ROM: "paper" int (up1^2 + up2^2) dt with up the
+                 # velocity minus its uncontrolled mean; "fluctuation" the same about the
+                 # window's own mean (flowctl.design.wake_cost centered=True), which does not
+                 # charge a control for moving the mean wake
+                 "cost": "paper"},
     "pod": {"enabled": True, "r_a": 6, "r_c": 20,
             "reg_rel": [1.0e-6, 1.0e-5, 1.0e-4, 1.0e-3, 1.0e-2], "adaptive": False,
             "modes": ["open_loop", "mixed"], "stabilized": False},
@@ -263,6 +268,9 @@ def load_study_config(source: Any = None) -> tuple[dict[str, Any], str, Any]:
         if bad or not cfg[sec][key]:
             raise ValueError(f"config key {name!r} must be a non-empty list of {MODES}, "
                              f"got {cfg[sec][key]!r}")
+    if ad["cost"] not in ("paper", "fluctuation"):
+        raise ValueError("config key 'adaptive.cost' must be 'paper' or 'fluctuation', got "
+                         f"{ad['cost']!r}")
     if ad["disagreement_weight"] > 0 and ad["ensemble"] < 2:
         raise ValueError("config key 'adaptive.disagreement_weight' > 0 needs "
                          "'adaptive.ensemble' >= 2")
