@@ -455,6 +455,9 @@ def _pipeline(cfg: dict, flow: BlasiusConfig, R: StepRunner, states: Path, *, re
     episodes: dict[int, list[dict]] = {}
     prev = None
     starts: dict[int, tuple[dict, dict]] = {}
+    # the ROMs each order's design ended on (refitted ones for the refit orders): the
+    # sensor co-optimisation of that order starts from them
+    design_roms: dict[int, list[dict]] = {}
     for n in sorted(set(cfg["baseline"]["orders"])):
         # candidates: the ERA + systune design of the order and the best design of the
         # order below embedded in this one (the same closed loop: a stable start)
@@ -470,11 +473,12 @@ def _pipeline(cfg: dict, flow: BlasiusConfig, R: StepRunner, states: Path, *, re
         b0, a0 = starts[n][0]["b"], starts[n][0]["a"]
         if d["refit"] == "all" or (d["refit"] == "unseen"
                                    and not starts[n][1]["rom_bounded"]):
-            designs[n], episodes[n] = refit_design(cfg, fd, R, Y, n, b0, a0, runs, roms, q0s,
-                                                   periods, scales, states, era_arr)
+            designs[n], episodes[n], design_roms[n] = refit_design(
+                cfg, fd, R, Y, n, b0, a0, runs, roms, q0s, periods, scales, states, era_arr)
         else:
             designs[n], episodes[n] = _adaptive_design(cfg, fd, R, Y, n, b0, a0, roms, q0s,
                                                        periods, scales, era_arr)
+            design_roms[n] = roms
         designs[n][1]["start"] = starts[n][1]["start"]
         designs[n][1]["start_candidates"] = starts[n][1]["candidates"]
         prev = (n, designs[n][0])
@@ -504,8 +508,8 @@ def _pipeline(cfg: dict, flow: BlasiusConfig, R: StepRunner, states: Path, *, re
     tasks = []
     if cfg["sensor"]["enabled"]:
         for n, (arr, _) in designs.items():
-            sensors[n] = R.step(f"sensor_K{n}", step_sensor, roms, runs, q0s, arr["b"],
-                                arr["a"], cfg, flow, periods, scales)
+            sensors[n] = R.step(f"sensor_K{n}", step_sensor, design_roms[n], runs, q0s,
+                                arr["b"], arr["a"], cfg, flow, periods, scales)
             pos = sensors[n][0]["position"]
             fmoved = dict(fd, sensor_y=[float(pos[0]), float(pos[1])])
             tasks.append((f"clir_sensor_K{n}", sf.run_impulse,
@@ -513,15 +517,34 @@ def _pipeline(cfg: dict, flow: BlasiusConfig, R: StepRunner, states: Path, *, re
                            controller_spec(sensors[n][0]["b"], sensors[n][0]["a"], cdt)),
                           {"chunk": ir_chunk}, ()))
     probe_labels: list[str] = []
+    n_neigh = 0
+    # the co-optimised moves are accepted by the flow at these fractions (as the designs)
+    fracs = sorted({float(f) for f in d["fractions"] if 0.0 < f < 1.0} | {1.0})
     if cfg["sensor"]["enabled"]:
-        # open-loop responses at the sensor's neighbours and the moved positions: the flow
-        # H2 of every position without a closed-loop run each (study_sensor)
+        # open-loop responses at the sensor's neighbours, the moved positions and the
+        # positions part of the way there: the flow H2 of every position without a
+        # closed-loop run each (study_sensor)
         hx, hy = ssn.local_spacing(np.asarray(runs[0]["xy_u"], float), *flow.sensor_y)
         probe_pos, probe_labels = ssn.neighbour_positions(
-            flow.sensor_y, hx, hy, [sensors[n][0]["position"] for n in sorted(sensors)])
+            flow.sensor_y, hx, hy, [sensors[n][0]["position"] for n in sorted(sensors)],
+            [ssn.move_label(n, 1.0) for n in sorted(sensors)])
+        n_neigh = len(probe_labels)
+        part_pos, part_labels = ssn.move_positions(
+            flow.sensor_y, {n: sensors[n][0]["position"] for n in sorted(sensors)},
+            [f for f in fracs if f < 1.0] or [1.0])
+        keep = [i for i, lab in enumerate(part_labels) if lab not in probe_labels]
+        probe_pos = np.concatenate([probe_pos, part_pos[keep]])
+        probe_labels = probe_labels + [part_labels[i] for i in keep]
         for j, name in ((0, "probes_w"), (1, "probes_a")):
             tasks.append((name, sf.run_probe_impulse, (fd, j, t_ir, cdt, probe_pos), {}, ()))
     b4 = R.batch(tasks, "flow runs 4/4 (moved sensors)") if tasks else {}
+    sensor_accept: dict[int, tuple[dict, dict]] = {}
+    if probe_labels:
+        for n in sorted(sensors):
+            sensor_accept[n] = R.step(
+                f"sensor_accept_K{n}", ssn.step_sensor_accept, Y, b4["probes_w"][0],
+                b4["probes_a"][0], probe_labels, n, designs[n][0]["b"], designs[n][0]["a"],
+                sensors[n][0]["b"], sensors[n][0]["a"], fracs, cfg)
     neighbours = None
     if probe_labels and optimum:
         ctrl = {f"ROM design K{n}": (n, arr["b"], arr["a"]) for n, (arr, _) in designs.items()}
@@ -529,9 +552,12 @@ def _pipeline(cfg: dict, flow: BlasiusConfig, R: StepRunner, states: Path, *, re
                      for n, (arr, _) in sensors.items()})
         opt_start = {n: (arr["b"], arr["a"]) for n, (arr, meta) in optimum.items()
                      if meta.get("ok")}
-        neighbours = R.step("sensor_neighbours", ssn.step_sensor_neighbours, Y,
-                            b4["probes_w"][0], b4["probes_a"][0], probe_labels, ctrl,
-                            opt_start, cfg)
+        # the neighbours and the whole moves only (the controllers are re-tuned at each)
+        pw, pa = ({"probes": np.asarray(b4[k][0]["probes"])[:n_neigh],
+                   "y_probe": np.asarray(b4[k][0]["y_probe"])[:n_neigh]}
+                  for k in ("probes_w", "probes_a"))
+        neighbours = R.step("sensor_neighbours", ssn.step_sensor_neighbours, Y, pw, pa,
+                            probe_labels[:n_neigh], ctrl, opt_start, cfg)
 
     # ---- model error in the design band: amplitude ratio with the baseline K0 at each F
     band = band_errors(era_arr, cdt, k0, roms, runs, q0s, Fs, refs, flow, cfg)
@@ -563,7 +589,7 @@ def _pipeline(cfg: dict, flow: BlasiusConfig, R: StepRunner, states: Path, *, re
     return {"Y": Y, "b1": b1, "b2": b2, "b3": b3, "b4": b4, "era": (era_arr, era_meta),
             "kp_era": kp_meta, "kp_ep2": kp_ep2, "kp_unstable": kp_unstable, "kps": kps,
             "baselines": baselines, "bound": bound, "robust": robust, "designs": designs,
-            "sensors": sensors,
+            "sensors": sensors, "sensor_accept": sensor_accept,
             "optimum": optimum, "episodes": episodes,
             "roms": roms, "rom1": rom1, "rom2": rom2, "rom1_meta": rom1_meta,
             "rom2_meta": rom2_meta, "Fs": Fs, "F1": F1, "T1": T1,

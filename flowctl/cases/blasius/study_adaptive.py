@@ -36,7 +36,7 @@ __all__ = ["refit_design"]
 def refit_design(cfg: dict, fd: dict, R: Any, Y: np.ndarray, n: int, b0: Any, a0: Any,
                  runs0: list[dict], roms0: list[dict], q0s: np.ndarray, periods: np.ndarray,
                  scales: np.ndarray, states: Path, era_arr: dict | None = None
-                 ) -> tuple[tuple[dict, dict], list[dict]]:
+                 ) -> tuple[tuple[dict, dict], list[dict], list[dict]]:
     """The ROM design of one order by the adaptive loop with refitted OpInf-ROMs.
 
     Parameters
@@ -78,6 +78,8 @@ def refit_design(cfg: dict, fd: dict, R: Any, Y: np.ndarray, n: int, b0: Any, a0
         the refitted ROMs taken), ``refits_refused`` (the frequencies whose refit was not
         taken: its loop diverged without control or under the deployed controller, so the
         ROM before it stays), ``flow_runs``, ``safeguard_fired``.
+    roms : list of dict
+        The ROMs the last design was made on (the refitted ones where taken).
     """
     d = cfg["design"]
     tl = cfg["timeline"]
@@ -158,12 +160,12 @@ def refit_design(cfg: dict, fd: dict, R: Any, Y: np.ndarray, n: int, b0: Any, a0
     if first is None:   # no episode: nothing deployed, the start stands
         return ({"b": b, "a": a, "history": np.zeros(0), "b0": np.ravel(b0),
                  "a0": np.ravel(a0), "b_onepass": b, "a_onepass": a},
-                {"J0": float("nan"), "J": float("nan"), "stopped": "no episode"}), hist
+                {"J0": float("nan"), "J": float("nan"), "stopped": "no episode"}), hist, roms
     out = ({"b": b, "a": a, "history": arr["history"], "b0": np.ravel(b0), "a0": np.ravel(a0),
             "b_onepass": first[0]["b"], "a_onepass": first[0]["a"]},
            {"J0": first[1]["J0"], "J": meta["J"],
             "stopped": f"{meta['stopped']}; {len(hist)} episode(s) with refitted ROMs"})
-    return out, hist
+    return out, hist, roms
 
 
 def _holds(rom: dict, q0: np.ndarray, controllers: list[tuple[np.ndarray, np.ndarray]],

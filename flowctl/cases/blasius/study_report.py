@@ -27,6 +27,7 @@ from flowctl.cases.blasius.study_summary import (
     optimum_text,
     order_paragraphs,
     sensor_neighbour_rows,
+    sensor_rows,
     verdict_text,
 )
 from flowctl.runstore import write_json
@@ -129,6 +130,7 @@ class BlasiusResults(ResultFields):
     periods: np.ndarray
     band: list[dict[str, Any]]
     sensor_neighbours: Step | None = None
+    sensor_accept: dict[int, Step] | None = None
 
 
 def _plt() -> Any:
@@ -543,19 +545,7 @@ def write_outputs(ctx: StudyContext, res: BlasiusResults, info: RunInfo) -> dict
              "a": "-" if r["a"] is None else " ".join(f"{x:.6g}" for x in r["a"])}
             for r in rows]
     write_table(ctab, tdir / "controllers", title="Controllers and their flow verdicts")
-    srows = []
-    for n, (arr, meta) in sorted(res.sensors.items()):
-        d = by.get(f"ROM design K{n}")
-        m = by.get(f"ROM design K{n} + moved sensor")
-        sb, sa, sd = PAPER_SENSOR.get(n, (None, None, (None, None)))
-        srows.append({"controller": f"order {n}",
-                      "H2/H2,0 initial sensor": d["h2_normalized_flow"] if d else None,
-                      "H2/H2,0 optimised sensor (flow)": m["h2_normalized_flow"] if m else None,
-                      "dx": float(arr["displacement"][0]), "dy": float(arr["displacement"][1]),
-                      "ROM J/J0": (float(meta["J"]) / float(meta["J0"])
-                                   if float(meta["J0"]) else None),
-                      "paper initial": sb, "paper optimised": sa,
-                      "paper (dx, dy)": f"({sd[0]}, {sd[1]})"})
+    srows, stext, smetrics = sensor_rows(res, by, PAPER_SENSOR)
     if srows:
         write_table(srows, tdir / "sensor_table", title="Sensor placement (appendix B)")
     nrows, ntext = sensor_neighbour_rows(res)
@@ -625,11 +615,7 @@ def write_outputs(ctx: StudyContext, res: BlasiusResults, info: RunInfo) -> dict
                            "candidates": meta.get("start_candidates", [])}
                           for n, (_, meta) in sorted(res.designs.items())],
         "energy": energy,
-        "sensor": [{"order": n, "position0": arr["position0"].tolist(),
-                    "position": arr["position"].tolist(),
-                    "displacement": arr["displacement"].tolist(), "sigma": meta["sigma"],
-                    "sigma_widened": meta["widened"]}
-                   for n, (arr, meta) in sorted(res.sensors.items())],
+        "sensor": smetrics,
         "sensor_neighbours": {"positions": nrows, "best": (res.sensor_neighbours or ({}, {}))[1]
                               .get("best")},
         "safeguard_fired": {str(n): any(r.get("safeguard_fired") for r in ep)
@@ -784,6 +770,8 @@ def write_outputs(ctx: StudyContext, res: BlasiusResults, info: RunInfo) -> dict
                   "Gaussian is a nearest-point selector with no gradient in its position, so "
                   "they were widened to the spacing (sensor.widen_to_grid)."
                   if res.sensors[orders[0]][1]["widened"] else "."))
+        if stext:
+            R.text(stext)
         if figs["bode_c"] is not None:
             R.figure(figs["bode_c"], "G_zw with the initial and the optimised sensor position")
         if nrows:

@@ -12,6 +12,13 @@ by the probe's record, and every closed loop at that position follows exactly
 position the study measures the designs' controllers as they are and the controller of
 each order re-tuned to that position (order 0 by the optimum's scan, higher orders by a
 pattern search from the flow optimum of the original position).
+
+The co-optimised position is accepted by the flow like the ROM designs' steps
+(:func:`step_sensor_accept`): the same probe runs record the positions at fractions of the
+ROMs' move, and the study keeps the fraction of the joint move (position and controller)
+with the lowest flow H2, the original design at the original position (fraction 0)
+included. A move the flow refuses is not deployed; the neighbouring positions then show
+whether the original position is the best one for the design.
 """
 
 from __future__ import annotations
@@ -20,9 +27,10 @@ from typing import Any
 
 import numpy as np
 
-from flowctl._validation import as_finite_array, finite_real
+from flowctl._validation import as_finite_array, finite_real, nonneg_int
 
-__all__ = ["local_spacing", "neighbour_positions", "probe_markov", "step_sensor_neighbours"]
+__all__ = ["local_spacing", "move_label", "move_positions", "neighbour_positions",
+           "probe_markov", "step_sensor_accept", "step_sensor_neighbours"]
 
 # relative H2 difference below which two positions count as equally good: the stopping
 # tolerance of the pattern search that re-tunes the controller (study_optimum.search_order)
@@ -56,8 +64,8 @@ def local_spacing(xy: np.ndarray, x0: float, y0: float) -> tuple[float, float]:
     return hx, hy
 
 
-def neighbour_positions(position: Any, hx: float, hy: float, moved: Any = ()
-                        ) -> tuple[np.ndarray, list[str]]:
+def neighbour_positions(position: Any, hx: float, hy: float, moved: Any = (),
+                        moved_labels: Any = None) -> tuple[np.ndarray, list[str]]:
     """The original position, its neighbours 1 and 2 cells away in x and y, moved positions.
 
     Parameters
@@ -68,6 +76,8 @@ def neighbour_positions(position: Any, hx: float, hy: float, moved: Any = ()
         Cell sizes (positive).
     moved : sequence of array_like, shape (2,)
         Further positions (e.g. the co-optimised ones).
+    moved_labels : sequence of str, optional
+        Their labels (default ``'moved 0'``, ``'moved 1'``, ...).
 
     Returns
     -------
@@ -87,6 +97,12 @@ def neighbour_positions(position: Any, hx: float, hy: float, moved: Any = ()
     for i, p in enumerate(moved):
         if p.size != 2:
             raise ValueError(f"moved[{i}] must be (x, y), got {p.size} values")
+    if moved_labels is None:
+        moved_labels = [f"moved {i}" for i in range(len(moved))]
+    moved_labels = [str(v) for v in moved_labels]
+    if len(moved_labels) != len(moved):
+        raise ValueError(f"moved_labels must name every moved position: {len(moved)} "
+                         f"positions, {len(moved_labels)} labels")
     pts, labels = [(x0, y0)], ["original"]
     for k in (1, 2):
         for sign, tag in ((1, "+"), (-1, "-")):
@@ -95,10 +111,147 @@ def neighbour_positions(position: Any, hx: float, hy: float, moved: Any = ()
             if y0 + sign * k * hy > 0:
                 pts.append((x0, y0 + sign * k * hy))
                 labels.append(f"y{tag}{k}")
-    for i, p in enumerate(moved):
+    for p, lab in zip(moved, moved_labels):
         pts.append(tuple(float(v) for v in np.ravel(p)))
-        labels.append(f"moved {i}")
+        labels.append(lab)
     return np.array(pts, float), labels
+
+
+def move_label(order: int, fraction: float) -> str:
+    """Probe label of the position at ``fraction`` of order ``order``'s sensor move.
+
+    Parameters
+    ----------
+    order : int
+        Controller order (>= 0).
+    fraction : float
+        Fraction of the move.
+
+    Returns
+    -------
+    str
+        ``'K{order} move {fraction:g}'``.
+    """
+    return f"K{nonneg_int(order, 'order')} move {finite_real(fraction, 'fraction'):g}"
+
+
+def move_positions(position: Any, moved: dict[int, Any], fractions: Any
+                   ) -> tuple[np.ndarray, list[str]]:
+    """Positions along each order's sensor move, at the given fractions of it.
+
+    Parameters
+    ----------
+    position : array_like, shape (2,)
+        The original sensor position.
+    moved : dict of int to array_like, shape (2,)
+        Per order the co-optimised position.
+    fractions : sequence of float
+        Fractions in (0, 1] of each move.
+
+    Returns
+    -------
+    positions : ndarray, shape (len(moved) * len(fractions), 2)
+        Order by order, fraction by fraction.
+    labels : list of str
+        :func:`move_label` of each.
+    """
+    p0 = as_finite_array(position, "position").ravel()
+    if p0.size != 2:
+        raise ValueError(f"position must be (x, y), got {p0.size} values")
+    fr = as_finite_array(fractions, "fractions", ndim=1)
+    if fr.size == 0 or np.any(fr <= 0) or np.any(fr > 1):
+        raise ValueError(f"fractions must lie in (0, 1], got {fr.tolist()}")
+    pts, labels = [], []
+    for n in sorted(moved):
+        p1 = as_finite_array(moved[n], f"moved[{n}]").ravel()
+        if p1.size != 2:
+            raise ValueError(f"moved[{n}] must be (x, y), got {p1.size} values")
+        for lam in fr:
+            pts.append(p0 + float(lam) * (p1 - p0))
+            labels.append(move_label(n, float(lam)))
+    return np.array(pts, float).reshape(-1, 2), labels
+
+
+def step_sensor_accept(Y: np.ndarray, probes_w: dict, probes_a: dict, labels: list[str],
+                       order: int, b0: Any, a0: Any, b1: Any, a1: Any, fractions: Any,
+                       cfg: dict) -> tuple[dict, dict]:
+    """Study step: the fraction of the co-optimised sensor move that the flow accepts.
+
+    At fraction ``lam`` the sensor sits at ``p0 + lam (p1 - p0)`` and the controller has
+    the coefficients ``c0 + lam (c1 - c0)``; its flow H2 is the exact closed loop of the
+    probe's records there (linear flow). Fraction 0 (the design as it is, at the original
+    position) is always a candidate, so the accepted point is never worse in the flow.
+
+    Parameters
+    ----------
+    Y : ndarray, shape (2, 2, N)
+        The flow's open-loop Markov parameters (original sensor).
+    probes_w, probes_a : dict
+        Arrays of :func:`flowctl.cases.blasius.study_flow.run_probe_impulse` from w and a;
+        they must hold the positions labelled ``'original'`` and
+        ``move_label(order, lam)`` for every fraction.
+    labels : list of str
+        Name of each probe position.
+    order : int
+        Controller order n.
+    b0, a0 : array_like, shapes (n + 1,) and (n,)
+        The design before the co-optimisation (at the original position).
+    b1, a1 : array_like, shapes (n + 1,) and (n,)
+        The co-optimised controller (at the moved position).
+    fractions : sequence of float
+        Fractions in (0, 1] of the move.
+    cfg : dict
+        Study configuration (``impulse.sample_dt``, ``h2.tail_tol``).
+
+    Returns
+    -------
+    arrays : dict
+        ``lam`` (k,) with 0 first, ``h2`` (k,) (inf: unstable in the flow), ``position``
+        (2,), ``b`` (n + 1,), ``a`` (n,) of the accepted point.
+    meta : dict
+        ``lam`` (accepted fraction), ``h2`` (its flow H2/H2,0), ``h2_from`` (fraction 0),
+        ``h2_full`` (the whole move), ``pays`` (the accepted point is better than the
+        design at the original position), ``flow_runs`` (0: the probe runs serve it).
+    """
+    from flowctl.cases.blasius.study_optimum import markov_cost
+
+    n = nonneg_int(order, "order")
+    cdt, tol = cfg["impulse"]["sample_dt"], cfg["h2"]["tail_tol"]
+    pos = as_finite_array(probes_w["probes"], "probes_w['probes']", ndim=2)
+    yw = as_finite_array(probes_w["y_probe"], "probes_w['y_probe']", ndim=2)
+    ya = as_finite_array(probes_a["y_probe"], "probes_a['y_probe']", ndim=2)
+    if yw.shape != ya.shape or yw.shape[0] != pos.shape[0] or len(labels) != pos.shape[0]:
+        raise ValueError("probes_w, probes_a and labels must describe the same positions")
+    c0 = np.concatenate([np.ravel(b0), np.ravel(a0)]).astype(float)
+    c1 = np.concatenate([np.ravel(b1), np.ravel(a1)]).astype(float)
+    if c0.size != 2 * n + 1 or c1.size != 2 * n + 1:
+        raise ValueError(f"the controllers must have {n + 1} + {n} coefficients for order "
+                         f"{n}, got {c0.size} and {c1.size}")
+    fr = as_finite_array(fractions, "fractions", ndim=1)
+    if fr.size == 0 or np.any(fr <= 0) or np.any(fr > 1):
+        raise ValueError(f"fractions must lie in (0, 1], got {fr.tolist()}")
+    lams = np.concatenate([[0.0], np.sort(fr)])
+    where = {lab: i for i, lab in enumerate(labels)}
+    z_unc = np.asarray(Y[1, 0], float)
+    fun_cache: dict[int, Any] = {}
+    h2 = np.full(lams.size, np.inf)
+    for k, lam in enumerate(lams):
+        lab = "original" if lam == 0.0 else move_label(n, float(lam))
+        if lab not in where:
+            raise ValueError(f"the probes hold no position labelled {lab!r}")
+        i = where[lab]
+        if i not in fun_cache:
+            fun_cache[i] = markov_cost(probe_markov(Y, yw[i], ya[i]), z_unc, cdt, tol, n)
+        h, ok = fun_cache[i]((c0 + lam * (c1 - c0))[None])
+        h2[k] = h[0] if ok[0] else np.inf
+    k = int(np.argmin(h2))
+    lam = float(lams[k])
+    c = c0 + lam * (c1 - c0)
+    i = where["original" if lam == 0.0 else move_label(n, lam)]
+    return ({"lam": lams, "h2": h2, "position": pos[i].copy(), "b": c[:n + 1],
+             "a": c[n + 1:]},
+            {"lam": lam, "h2": float(h2[k]), "h2_from": float(h2[0]),
+             "h2_full": float(h2[-1]), "pays": bool(h2[k] < h2[0]), "flow_runs": 0})
 
 
 def probe_markov(Y: np.ndarray, y_w: np.ndarray, y_a: np.ndarray) -> np.ndarray:

@@ -476,3 +476,92 @@ def verdict_text(rows: list[dict], res: object) -> str:
                      f"({bnd['evidence']})")
     return "Comparison in the flow: " + "; ".join(parts) + "." if parts else ""
 
+
+
+def sensor_rows(res: object, by: dict[str, dict], paper: dict
+                ) -> tuple[list[dict], str, list[dict]]:
+    """The sensor co-optimisation's table, its verdict per order and its metrics entries.
+
+    Parameters
+    ----------
+    res : BlasiusResults
+        Pipeline results (``sensors``, ``sensor_accept``, ``sensor_neighbours``).
+    by : dict of str to dict
+        Controller rows of the report by name (``h2_normalized_flow``).
+    paper : dict of int to (float, float, (float, float))
+        The paper's initial and optimised H2 and displacement per order.
+
+    Returns
+    -------
+    rows : list of dict
+        One per order: the design's flow H2 at the original sensor, the ROMs' whole move
+        in the flow (closed-loop run), the fraction of it the flow accepted and its H2.
+    text : str
+        Per order whether the move pays in the flow and, where it does not, whether the
+        design is best at the original position among the measured neighbours.
+    metrics : list of dict
+        The ``sensor`` entries of ``metrics.json``.
+    """
+    accept = getattr(res, "sensor_accept", None) or {}
+    nb = getattr(res, "sensor_neighbours", None)
+    rows, parts, out = [], [], []
+    for n, (arr, meta) in sorted(res.sensors.items()):
+        d = by.get(f"ROM design K{n}")
+        m = by.get(f"ROM design K{n} + moved sensor")
+        acc = accept.get(n)
+        sb, sa, sd = paper.get(n, (None, None, (None, None)))
+        j_ratio = (float(meta["J"]) / float(meta["J0"])
+                   if np.isfinite(float(meta["J0"])) and float(meta["J0"]) else None)
+        row = {"controller": f"order {n}",
+               "H2/H2,0 initial sensor": d["h2_normalized_flow"] if d else None,
+               "H2/H2,0 optimised sensor (flow)": m["h2_normalized_flow"] if m else None,
+               "accepted fraction": acc[1]["lam"] if acc else None,
+               "H2/H2,0 accepted (flow)": acc[1]["h2"] if acc else None,
+               "dx": float(arr["displacement"][0]), "dy": float(arr["displacement"][1]),
+               "ROM J/J0": j_ratio, "paper initial": sb, "paper optimised": sa,
+               "paper (dx, dy)": f"({sd[0]}, {sd[1]})"}
+        rows.append(row)
+        entry = {"order": n, "position0": arr["position0"].tolist(),
+                 "position": arr["position"].tolist(),
+                 "displacement": arr["displacement"].tolist(), "sigma": meta["sigma"],
+                 "sigma_widened": meta["widened"]}
+        if acc:
+            entry.update(accepted_fraction=acc[1]["lam"],
+                         position_accepted=np.asarray(acc[0]["position"]).tolist(),
+                         h2_normalized_flow_initial=acc[1]["h2_from"],
+                         h2_normalized_flow_moved=acc[1]["h2_full"],
+                         h2_normalized_flow_accepted=acc[1]["h2"], move_pays=acc[1]["pays"])
+        if meta.get("diverged"):
+            parts.append(f"Order {n}: {meta['diverged']}.")
+        elif acc and acc[1]["pays"]:
+            parts.append(f"Order {n}: the co-optimised move pays in the flow: "
+                         f"{_fmt(acc[1]['lam'])} of it accepted, H2/H2,0 "
+                         f"{_fmt(acc[1]['h2_from'])} -> {_fmt(acc[1]['h2'])} (the whole "
+                         f"move {_fmt(acc[1]['h2_full'])}).")
+        elif acc:
+            parts.append(f"Order {n}: no fraction of the ROMs' move lowers the flow H2 "
+                         f"(whole move {_fmt(acc[1]['h2_full'])} against "
+                         f"{_fmt(acc[1]['h2_from'])}); the sensor stays.")
+        if nb is not None and not (acc and acc[1]["pays"]):
+            narr, nmeta = nb
+            name = f"ROM design K{n}"
+            if name in nmeta["controllers"]:
+                c = nmeta["controllers"].index(name)
+                h = np.asarray(narr["h2_fixed"], float)[:, c]
+                labels = nmeta["labels"]
+                cand = [i for i, lab in enumerate(labels) if " move " not in lab]
+                k = min(cand, key=lambda i: h[i])
+                best_here = bool(h[k] >= h[0] * (1 - 1e-9))
+                entry["original_optimal_for_design"] = best_here
+                parts.append(
+                    f"For the design as it is the original position is the best of the "
+                    f"measured neighbours ({_fmt(h[0])}; next best {labels[k] if k else '-'})."
+                    if best_here else
+                    f"For the design as it is, neighbour {labels[k]} is better "
+                    f"({_fmt(h[k])} against {_fmt(h[0])} at the original).")
+        out.append(entry)
+    text = ("The co-optimised sensor move (position and controller together) is accepted "
+            "by the flow at the fractions of the designs' steps, the design at the original "
+            "position included, each point the exact closed loop of the probe impulse "
+            "responses there. " + " ".join(parts)) if parts else ""
+    return rows, text, out

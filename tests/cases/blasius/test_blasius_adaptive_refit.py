@@ -127,10 +127,13 @@ def test_refit_with_the_deployed_loop_corrects_the_rom(monkeypatch, tmp_path):
 
     err0 = rom_error(rom0)
     R = _Runner()
-    (arr, meta), hist = sa.refit_design(cfg, {}, R, _markov(), 1, b1, a1, [run0], [rom0],
-                                        Q0[None], np.array([period]), np.array([1.0]),
-                                        tmp_path, None)
+    (arr, meta), hist, roms_last = sa.refit_design(
+        cfg, {}, R, _markov(), 1, b1, a1, [run0], [rom0], Q0[None], np.array([period]),
+        np.array([1.0]), tmp_path, None)
     rom1 = R.steps["refit_K1_ep1_F0"][0]
+    # the ROMs returned are those of the last episode's refit (the sensor step starts there)
+    last = max(k for k in R.steps if k.startswith("refit_K1_ep") and k.endswith("_F0"))
+    assert roms_last[0] is R.steps[last][0]
     err1 = rom_error(rom1)
     # measured: 0.0998 before the refit, 0.0126 after (what remains is the OpInf derivative
     # estimate of the held input); the bounds leave a factor 2 either way

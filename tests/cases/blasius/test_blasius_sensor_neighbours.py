@@ -82,3 +82,55 @@ def test_a_better_probe_is_found_and_the_original_is_optimal_among_copies():
         {"probes": probes_a["probes"][[0, 2]], "y_probe": probes_a["y_probe"][[0, 2]]},
         ["original", "x-1"], {"K0": (0, [k], [])}, {0: ([k], [])}, _cfg())
     assert meta2["best"]["0"]["original_optimal"] is True
+
+
+def test_move_positions_lie_on_the_line_of_each_move():
+    pos, lab = ss.move_positions((10.0, 1.0), {2: (12.0, 2.0), 0: (9.0, 1.0)}, [0.5, 1.0])
+    assert lab == ["K0 move 0.5", "K0 move 1", "K2 move 0.5", "K2 move 1"]
+    np.testing.assert_allclose(pos, [[9.5, 1.0], [9.0, 1.0], [11.0, 1.5], [12.0, 2.0]])
+
+
+def _probe_set(rows: list[list[float]]):
+    # probes with the feedback sensor sensing cy . x of the three-state plant
+    ys = [era_markov(_plant(cy), N) for cy in rows]
+    pos = np.array([[10.0 + i, 1.0] for i in range(len(rows))])
+    return ({"probes": pos, "y_probe": np.stack([y[0, 0] for y in ys])},
+            {"probes": pos, "y_probe": np.stack([y[0, 1] for y in ys])})
+
+
+def _h2_gain(cy: list[float], k: float) -> float:
+    # the closed loop a = k y_fb from the plant's matrices, H2 by Lyapunov, normalised
+    P = _plant(cy)
+    Tz = ct.ss(P.A + k * P.B[:, 1:2] @ P.C[0:1], P.B[:, 0:1], P.C[1:2], 0, DT)
+    return h2_norm(Tz) / h2_norm(P[1, 0])
+
+
+def test_the_flow_accepts_the_best_fraction_of_a_sensor_move():
+    # the move goes from the sensor at x3 towards the disturbance mode x1 with the gain
+    # changed along: at each fraction the exact H2 of that position and gain (brute force
+    # by Lyapunov) decides; the step must return the fraction with the lowest of them
+    Y = era_markov(_plant([0.0, 0.0, 1.0]), N)
+    rows = [[0.0, 0.0, 1.0], [0.5, 0.0, 0.6], [1.0, 0.0, 0.2]]
+    labels = ["original", "K0 move 0.5", "K0 move 1"]
+    pw, pa = _probe_set(rows)
+    k0, k1 = -0.2, -0.6
+    arr, meta = ss.step_sensor_accept(Y, pw, pa, labels, 0, [k0], [], [k1], [], [0.5, 1.0],
+                                      _cfg())
+    want = [_h2_gain(rows[0], k0), _h2_gain(rows[1], 0.5 * (k0 + k1)), _h2_gain(rows[2], k1)]
+    np.testing.assert_allclose(arr["h2"], want, rtol=1e-6)
+    best = int(np.argmin(want))
+    assert best == 1           # here half the move beats both ends (0.394 / 0.724 / 0.574)
+    assert meta["lam"] == 0.5 and meta["pays"] is True
+    assert meta["h2_from"] == pytest.approx(want[0]) and meta["h2_full"] == pytest.approx(want[2])
+    np.testing.assert_allclose(arr["position"], pw["probes"][best])
+    assert arr["b"][0] == pytest.approx([k0, 0.5 * (k0 + k1), k1][best])
+    # a move that only hurts (towards a sensor that sees less) is refused: fraction 0 kept
+    worse = [[0.0, 0.0, 1.0], [0.0, 0.0, 0.7], [0.0, 0.0, 0.3]]
+    pw2, pa2 = _probe_set(worse)
+    arr2, meta2 = ss.step_sensor_accept(Y, pw2, pa2, labels, 0, [-0.9], [], [0.5], [],
+                                        [0.5, 1.0], _cfg())
+    want2 = [_h2_gain(worse[0], -0.9), _h2_gain(worse[1], -0.2), _h2_gain(worse[2], 0.5)]
+    np.testing.assert_allclose(arr2["h2"], want2, rtol=1e-6)
+    assert want2[0] < min(want2[1:])
+    assert meta2["lam"] == 0.0 and meta2["pays"] is False
+    np.testing.assert_allclose(arr2["position"], pw2["probes"][0])
