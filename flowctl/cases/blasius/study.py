@@ -505,11 +505,15 @@ def _pipeline(cfg: dict, flow: BlasiusConfig, R: StepRunner, states: Path, *, re
 
     # ---- sensor placement (appendix B) and batch 4: the moved sensors in the flow
     sensors: dict[int, tuple[dict, dict]] = {}
+    sensors_pos: dict[int, tuple[dict, dict]] = {}   # the position alone, controller held
     tasks = []
     if cfg["sensor"]["enabled"]:
         for n, (arr, _) in designs.items():
             sensors[n] = R.step(f"sensor_K{n}", step_sensor, design_roms[n], runs, q0s,
                                 arr["b"], arr["a"], cfg, flow, periods, scales)
+            sensors_pos[n] = R.step(f"sensor_position_K{n}", step_sensor, design_roms[n],
+                                    runs, q0s, arr["b"], arr["a"], cfg, flow, periods,
+                                    scales, False)
             pos = sensors[n][0]["position"]
             fmoved = dict(fd, sensor_y=[float(pos[0]), float(pos[1])])
             tasks.append((f"clir_sensor_K{n}", sf.run_impulse,
@@ -529,12 +533,13 @@ def _pipeline(cfg: dict, flow: BlasiusConfig, R: StepRunner, states: Path, *, re
             flow.sensor_y, hx, hy, [sensors[n][0]["position"] for n in sorted(sensors)],
             [ssn.move_label(n, 1.0) for n in sorted(sensors)])
         n_neigh = len(probe_labels)
-        part_pos, part_labels = ssn.move_positions(
-            flow.sensor_y, {n: sensors[n][0]["position"] for n in sorted(sensors)},
-            [f for f in fracs if f < 1.0] or [1.0])
-        keep = [i for i, lab in enumerate(part_labels) if lab not in probe_labels]
-        probe_pos = np.concatenate([probe_pos, part_pos[keep]])
-        probe_labels = probe_labels + [part_labels[i] for i in keep]
+        for move, steps in (("joint", sensors), ("position", sensors_pos)):
+            part_pos, part_labels = ssn.move_positions(
+                flow.sensor_y, {n: steps[n][0]["position"] for n in sorted(steps)}, fracs,
+                move)
+            keep = [i for i, lab in enumerate(part_labels) if lab not in probe_labels]
+            probe_pos = np.concatenate([probe_pos, part_pos[keep]])
+            probe_labels = probe_labels + [part_labels[i] for i in keep]
         for j, name in ((0, "probes_w"), (1, "probes_a")):
             tasks.append((name, sf.run_probe_impulse, (fd, j, t_ir, cdt, probe_pos), {}, ()))
     b4 = R.batch(tasks, "flow runs 4/4 (moved sensors)") if tasks else {}
@@ -544,7 +549,8 @@ def _pipeline(cfg: dict, flow: BlasiusConfig, R: StepRunner, states: Path, *, re
             sensor_accept[n] = R.step(
                 f"sensor_accept_K{n}", ssn.step_sensor_accept, Y, b4["probes_w"][0],
                 b4["probes_a"][0], probe_labels, n, designs[n][0]["b"], designs[n][0]["a"],
-                sensors[n][0]["b"], sensors[n][0]["a"], fracs, cfg)
+                {"joint": (sensors[n][0]["b"], sensors[n][0]["a"]),
+                 "position": (designs[n][0]["b"], designs[n][0]["a"])}, fracs, cfg)
     neighbours = None
     if probe_labels and optimum:
         ctrl = {f"ROM design K{n}": (n, arr["b"], arr["a"]) for n, (arr, _) in designs.items()}
@@ -589,7 +595,7 @@ def _pipeline(cfg: dict, flow: BlasiusConfig, R: StepRunner, states: Path, *, re
     return {"Y": Y, "b1": b1, "b2": b2, "b3": b3, "b4": b4, "era": (era_arr, era_meta),
             "kp_era": kp_meta, "kp_ep2": kp_ep2, "kp_unstable": kp_unstable, "kps": kps,
             "baselines": baselines, "bound": bound, "robust": robust, "designs": designs,
-            "sensors": sensors, "sensor_accept": sensor_accept,
+            "sensors": sensors, "sensor_accept": sensor_accept, "sensors_position": sensors_pos,
             "optimum": optimum, "episodes": episodes,
             "roms": roms, "rom1": rom1, "rom2": rom2, "rom1_meta": rom1_meta,
             "rom2_meta": rom2_meta, "Fs": Fs, "F1": F1, "T1": T1,

@@ -87,6 +87,9 @@ class BlasiusResults(ResultFields):
         A/A_ref under K0 at the design frequencies: flow, ERA-ROM, OpInf-ROMs.
     sensor_neighbours : Step or None
         Flow H2 at the sensor's neighbouring positions (:mod:`.study_sensor`).
+    sensor_accept, sensors_position : dict of int to Step, optional
+        Per order the point of the sensor moves the flow accepted, and the ROMs' move of
+        the position alone (controller held).
     """
 
     Y: np.ndarray
@@ -131,6 +134,7 @@ class BlasiusResults(ResultFields):
     band: list[dict[str, Any]]
     sensor_neighbours: Step | None = None
     sensor_accept: dict[int, Step] | None = None
+    sensors_position: dict[int, Step] | None = None
 
 
 def _plt() -> Any:

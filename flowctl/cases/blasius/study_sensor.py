@@ -14,11 +14,15 @@ each order re-tuned to that position (order 0 by the optimum's scan, higher orde
 pattern search from the flow optimum of the original position).
 
 The co-optimised position is accepted by the flow like the ROM designs' steps
-(:func:`step_sensor_accept`): the same probe runs record the positions at fractions of the
-ROMs' move, and the study keeps the fraction of the joint move (position and controller)
-with the lowest flow H2, the original design at the original position (fraction 0)
-included. A move the flow refuses is not deployed; the neighbouring positions then show
-whether the original position is the best one for the design.
+(:func:`step_sensor_accept`). Two moves come from the ROMs: the paper's joint move of
+position and controller, and the position alone with the controller held at its design (the
+frequency-specific ROMs see the loop only in the design band, so a controller they retune
+can lose off the band what it gains in it; the design's controller was made with the
+broadband term that guards against that). The same probe runs record the positions at
+fractions of both moves, and the study keeps the point with the lowest flow H2, the design
+at the original position (fraction 0) included. A move the flow refuses is not deployed;
+the neighbouring positions then show whether the original position is the best one for
+the design.
 """
 
 from __future__ import annotations
@@ -27,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from flowctl._validation import as_finite_array, finite_real, nonneg_int
+from flowctl._validation import as_finite_array, check_choice, finite_real, nonneg_int
 
 __all__ = ["local_spacing", "move_label", "move_positions", "neighbour_positions",
            "probe_markov", "step_sensor_accept", "step_sensor_neighbours"]
@@ -117,8 +121,13 @@ def neighbour_positions(position: Any, hx: float, hy: float, moved: Any = (),
     return np.array(pts, float), labels
 
 
-def move_label(order: int, fraction: float) -> str:
-    """Probe label of the position at ``fraction`` of order ``order``'s sensor move.
+#: the candidate moves of the co-optimisation: position and controller together (the
+#: paper's appendix B) and the position alone, the controller held at its design
+MOVES = ("joint", "position")
+
+
+def move_label(order: int, fraction: float, move: str = "joint") -> str:
+    """Probe label of the position at ``fraction`` of one of order ``order``'s sensor moves.
 
     Parameters
     ----------
@@ -126,16 +135,21 @@ def move_label(order: int, fraction: float) -> str:
         Controller order (>= 0).
     fraction : float
         Fraction of the move.
+    move : {'joint', 'position'}
+        Which move (:data:`MOVES`).
 
     Returns
     -------
     str
-        ``'K{order} move {fraction:g}'``.
+        ``'K{order} move {fraction:g}'`` (joint) or ``'K{order} position move {fraction:g}'``.
     """
-    return f"K{nonneg_int(order, 'order')} move {finite_real(fraction, 'fraction'):g}"
+    n = nonneg_int(order, "order")
+    lam = finite_real(fraction, "fraction")
+    check_choice(move, "move", MOVES)
+    return f"K{n} move {lam:g}" if move == "joint" else f"K{n} position move {lam:g}"
 
 
-def move_positions(position: Any, moved: dict[int, Any], fractions: Any
+def move_positions(position: Any, moved: dict[int, Any], fractions: Any, move: str = "joint"
                    ) -> tuple[np.ndarray, list[str]]:
     """Positions along each order's sensor move, at the given fractions of it.
 
@@ -147,6 +161,8 @@ def move_positions(position: Any, moved: dict[int, Any], fractions: Any
         Per order the co-optimised position.
     fractions : sequence of float
         Fractions in (0, 1] of each move.
+    move : {'joint', 'position'}
+        Which move they are (for the labels).
 
     Returns
     -------
@@ -158,9 +174,7 @@ def move_positions(position: Any, moved: dict[int, Any], fractions: Any
     p0 = as_finite_array(position, "position").ravel()
     if p0.size != 2:
         raise ValueError(f"position must be (x, y), got {p0.size} values")
-    fr = as_finite_array(fractions, "fractions", ndim=1)
-    if fr.size == 0 or np.any(fr <= 0) or np.any(fr > 1):
-        raise ValueError(f"fractions must lie in (0, 1], got {fr.tolist()}")
+    fr = _fractions(fractions)
     pts, labels = [], []
     for n in sorted(moved):
         p1 = as_finite_array(moved[n], f"moved[{n}]").ravel()
@@ -168,19 +182,27 @@ def move_positions(position: Any, moved: dict[int, Any], fractions: Any
             raise ValueError(f"moved[{n}] must be (x, y), got {p1.size} values")
         for lam in fr:
             pts.append(p0 + float(lam) * (p1 - p0))
-            labels.append(move_label(n, float(lam)))
+            labels.append(move_label(n, float(lam), move))
     return np.array(pts, float).reshape(-1, 2), labels
 
 
-def step_sensor_accept(Y: np.ndarray, probes_w: dict, probes_a: dict, labels: list[str],
-                       order: int, b0: Any, a0: Any, b1: Any, a1: Any, fractions: Any,
-                       cfg: dict) -> tuple[dict, dict]:
-    """Study step: the fraction of the co-optimised sensor move that the flow accepts.
+def _fractions(fractions: Any) -> np.ndarray:
+    fr = as_finite_array(fractions, "fractions", ndim=1)
+    if fr.size == 0 or np.any(fr <= 0) or np.any(fr > 1):
+        raise ValueError(f"fractions must lie in (0, 1], got {fr.tolist()}")
+    return np.sort(fr)
 
-    At fraction ``lam`` the sensor sits at ``p0 + lam (p1 - p0)`` and the controller has
-    the coefficients ``c0 + lam (c1 - c0)``; its flow H2 is the exact closed loop of the
-    probe's records there (linear flow). Fraction 0 (the design as it is, at the original
-    position) is always a candidate, so the accepted point is never worse in the flow.
+
+def step_sensor_accept(Y: np.ndarray, probes_w: dict, probes_a: dict, labels: list[str],
+                       order: int, b0: Any, a0: Any, moves: dict[str, tuple[Any, Any]],
+                       fractions: Any, cfg: dict) -> tuple[dict, dict]:
+    """Study step: the point of the co-optimised sensor moves that the flow accepts.
+
+    At fraction ``lam`` of a move the sensor sits at ``p0 + lam (p1 - p0)`` and the
+    controller has the coefficients ``c0 + lam (c1 - c0)``; its flow H2 is the exact
+    closed loop of the probe's records there (linear flow). The design as it is at the
+    original position (fraction 0) is always a candidate, so the accepted point is never
+    worse in the flow than the design.
 
     Parameters
     ----------
@@ -189,29 +211,32 @@ def step_sensor_accept(Y: np.ndarray, probes_w: dict, probes_a: dict, labels: li
     probes_w, probes_a : dict
         Arrays of :func:`flowctl.cases.blasius.study_flow.run_probe_impulse` from w and a;
         they must hold the positions labelled ``'original'`` and
-        ``move_label(order, lam)`` for every fraction.
+        ``move_label(order, lam, move)`` for every move and fraction.
     labels : list of str
         Name of each probe position.
     order : int
         Controller order n.
     b0, a0 : array_like, shapes (n + 1,) and (n,)
         The design before the co-optimisation (at the original position).
-    b1, a1 : array_like, shapes (n + 1,) and (n,)
-        The co-optimised controller (at the moved position).
+    moves : dict of str to (array_like, array_like)
+        Per move of :data:`MOVES` the co-optimised controller ``(b1, a1)`` at its moved
+        position (``(b0, a0)`` for the position move).
     fractions : sequence of float
-        Fractions in (0, 1] of the move.
+        Fractions in (0, 1] of each move.
     cfg : dict
         Study configuration (``impulse.sample_dt``, ``h2.tail_tol``).
 
     Returns
     -------
     arrays : dict
-        ``lam`` (k,) with 0 first, ``h2`` (k,) (inf: unstable in the flow), ``position``
-        (2,), ``b`` (n + 1,), ``a`` (n,) of the accepted point.
+        ``lam`` (k,) with 0 first, ``h2`` (m, k) per move in the order of ``moves`` (inf:
+        unstable in the flow), ``position`` (2,), ``b`` (n + 1,), ``a`` (n,) of the
+        accepted point.
     meta : dict
-        ``lam`` (accepted fraction), ``h2`` (its flow H2/H2,0), ``h2_from`` (fraction 0),
-        ``h2_full`` (the whole move), ``pays`` (the accepted point is better than the
-        design at the original position), ``flow_runs`` (0: the probe runs serve it).
+        ``moves`` (their names), ``move`` (the accepted one's, '' for fraction 0), ``lam``
+        (accepted fraction), ``h2`` (its flow H2/H2,0), ``h2_from`` (fraction 0),
+        ``h2_full`` (per move the whole move), ``pays`` (the accepted point is better than
+        the design at the original position), ``flow_runs`` (0: the probe runs serve it).
     """
     from flowctl.cases.blasius.study_optimum import markov_cost
 
@@ -223,35 +248,49 @@ def step_sensor_accept(Y: np.ndarray, probes_w: dict, probes_a: dict, labels: li
     if yw.shape != ya.shape or yw.shape[0] != pos.shape[0] or len(labels) != pos.shape[0]:
         raise ValueError("probes_w, probes_a and labels must describe the same positions")
     c0 = np.concatenate([np.ravel(b0), np.ravel(a0)]).astype(float)
-    c1 = np.concatenate([np.ravel(b1), np.ravel(a1)]).astype(float)
-    if c0.size != 2 * n + 1 or c1.size != 2 * n + 1:
-        raise ValueError(f"the controllers must have {n + 1} + {n} coefficients for order "
-                         f"{n}, got {c0.size} and {c1.size}")
-    fr = as_finite_array(fractions, "fractions", ndim=1)
-    if fr.size == 0 or np.any(fr <= 0) or np.any(fr > 1):
-        raise ValueError(f"fractions must lie in (0, 1], got {fr.tolist()}")
-    lams = np.concatenate([[0.0], np.sort(fr)])
+    if c0.size != 2 * n + 1:
+        raise ValueError(f"b0, a0 must have {n + 1} + {n} coefficients for order {n}, got "
+                         f"{c0.size}")
+    if not moves:
+        raise ValueError("moves must name at least one move")
+    names = [check_choice(m, "moves", MOVES) for m in moves]
+    c1s = []
+    for m in names:
+        b1, a1 = moves[m]
+        c1 = np.concatenate([np.ravel(b1), np.ravel(a1)]).astype(float)
+        if c1.size != 2 * n + 1:
+            raise ValueError(f"the {m} move's controller must have {n + 1} + {n} "
+                             f"coefficients for order {n}, got {c1.size}")
+        c1s.append(c1)
+    lams = np.concatenate([[0.0], _fractions(fractions)])
     where = {lab: i for i, lab in enumerate(labels)}
     z_unc = np.asarray(Y[1, 0], float)
-    fun_cache: dict[int, Any] = {}
-    h2 = np.full(lams.size, np.inf)
-    for k, lam in enumerate(lams):
-        lab = "original" if lam == 0.0 else move_label(n, float(lam))
+    funs: dict[int, Any] = {}
+
+    def index(m: str, lam: float) -> int:
+        lab = "original" if lam == 0.0 else move_label(n, lam, m)
         if lab not in where:
             raise ValueError(f"the probes hold no position labelled {lab!r}")
-        i = where[lab]
-        if i not in fun_cache:
-            fun_cache[i] = markov_cost(probe_markov(Y, yw[i], ya[i]), z_unc, cdt, tol, n)
-        h, ok = fun_cache[i]((c0 + lam * (c1 - c0))[None])
-        h2[k] = h[0] if ok[0] else np.inf
-    k = int(np.argmin(h2))
+        return where[lab]
+
+    h2 = np.full((len(names), lams.size), np.inf)
+    for j, (m, c1) in enumerate(zip(names, c1s)):
+        for k, lam in enumerate(lams):
+            i = index(m, float(lam))
+            if i not in funs:
+                funs[i] = markov_cost(probe_markov(Y, yw[i], ya[i]), z_unc, cdt, tol, n)
+            h, ok = funs[i]((c0 + lam * (c1 - c0))[None])
+            h2[j, k] = h[0] if ok[0] else np.inf
+    j, k = np.unravel_index(int(np.argmin(h2)), h2.shape)
     lam = float(lams[k])
-    c = c0 + lam * (c1 - c0)
-    i = where["original" if lam == 0.0 else move_label(n, lam)]
+    c = c0 + lam * (c1s[j] - c0)
+    i = index(names[j], lam)
     return ({"lam": lams, "h2": h2, "position": pos[i].copy(), "b": c[:n + 1],
              "a": c[n + 1:]},
-            {"lam": lam, "h2": float(h2[k]), "h2_from": float(h2[0]),
-             "h2_full": float(h2[-1]), "pays": bool(h2[k] < h2[0]), "flow_runs": 0})
+            {"moves": names, "move": names[j] if lam > 0 else "", "lam": lam,
+             "h2": float(h2[j, k]), "h2_from": float(h2[0, 0]),
+             "h2_full": {m: float(h2[q, -1]) for q, m in enumerate(names)},
+             "pays": bool(h2[j, k] < h2[0, 0]), "flow_runs": 0})
 
 
 def probe_markov(Y: np.ndarray, y_w: np.ndarray, y_a: np.ndarray) -> np.ndarray:

@@ -318,8 +318,8 @@ def step_design(roms: list[dict], q0: np.ndarray, b0: Any, a0: Any, cfg: dict,
 
 
 def step_sensor(roms: list[dict], runs: list[dict], q0: np.ndarray, b0: Any, a0: Any,
-                 cfg: dict, flow: BlasiusConfig, periods: np.ndarray, scales: np.ndarray
-                 ) -> tuple[dict, dict]:
+                 cfg: dict, flow: BlasiusConfig, periods: np.ndarray, scales: np.ndarray,
+                 train_controller: bool = True) -> tuple[dict, dict]:
     """The joint design of the sensor position and the controller on the OpInf-ROMs.
 
     Parameters
@@ -340,6 +340,9 @@ def step_sensor(roms: list[dict], runs: list[dict], q0: np.ndarray, b0: Any, a0:
         Forcing period of each ROM.
     scales : numpy.ndarray
         Normalisation of each ROM's cost.
+    train_controller : bool, optional
+        True (default): position and controller together (the paper's appendix B); False:
+        the position alone, the controller held at ``(b0, a0)``.
 
     Returns
     -------
@@ -381,7 +384,7 @@ def step_sensor(roms: list[dict], runs: list[dict], q0: np.ndarray, b0: Any, a0:
             sigma=(float(sig[0]), float(sig[1])), n_periods=d["n_periods"],
             alpha=d["alpha"], j2_th=d["j2_th"], lr=lr_b,
             lr_position=cfg["sensor"]["lr_position"], max_steps=cfg["sensor"]["max_steps"],
-            seed=d["seed"])
+            seed=d["seed"], train_controller=bool(train_controller))
     except SimulationDiverged as exc:
         # the start diverges on the ROMs (e.g. an undesigned start whose own poles lie
         # outside the unit circle): nothing to co-optimise from; the sensor stays put and

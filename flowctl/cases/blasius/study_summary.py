@@ -503,6 +503,7 @@ def sensor_rows(res: object, by: dict[str, dict], paper: dict
         The ``sensor`` entries of ``metrics.json``.
     """
     accept = getattr(res, "sensor_accept", None) or {}
+    pos_only = getattr(res, "sensors_position", None) or {}
     nb = getattr(res, "sensor_neighbours", None)
     rows, parts, out = [], [], []
     for n, (arr, meta) in sorted(res.sensors.items()):
@@ -515,7 +516,9 @@ def sensor_rows(res: object, by: dict[str, dict], paper: dict
         row = {"controller": f"order {n}",
                "H2/H2,0 initial sensor": d["h2_normalized_flow"] if d else None,
                "H2/H2,0 optimised sensor (flow)": m["h2_normalized_flow"] if m else None,
-               "accepted fraction": acc[1]["lam"] if acc else None,
+               "H2/H2,0 position only (flow)": (acc[1]["h2_full"].get("position")
+                                                if acc else None),
+               "accepted": (f"{acc[1]['move'] or 'none'} {acc[1]['lam']:g}" if acc else None),
                "H2/H2,0 accepted (flow)": acc[1]["h2"] if acc else None,
                "dx": float(arr["displacement"][0]), "dy": float(arr["displacement"][1]),
                "ROM J/J0": j_ratio, "paper initial": sb, "paper optimised": sa,
@@ -525,23 +528,31 @@ def sensor_rows(res: object, by: dict[str, dict], paper: dict
                  "position": arr["position"].tolist(),
                  "displacement": arr["displacement"].tolist(), "sigma": meta["sigma"],
                  "sigma_widened": meta["widened"]}
+        if n in pos_only:
+            entry["position_only"] = np.asarray(pos_only[n][0]["position"]).tolist()
         if acc:
-            entry.update(accepted_fraction=acc[1]["lam"],
+            entry.update(accepted_move=acc[1]["move"], accepted_fraction=acc[1]["lam"],
                          position_accepted=np.asarray(acc[0]["position"]).tolist(),
+                         b_accepted=np.asarray(acc[0]["b"]).tolist(),
+                         a_accepted=np.asarray(acc[0]["a"]).tolist(),
                          h2_normalized_flow_initial=acc[1]["h2_from"],
-                         h2_normalized_flow_moved=acc[1]["h2_full"],
+                         h2_normalized_flow_moved=acc[1]["h2_full"].get("joint"),
+                         h2_normalized_flow_position_only=acc[1]["h2_full"].get("position"),
                          h2_normalized_flow_accepted=acc[1]["h2"], move_pays=acc[1]["pays"])
         if meta.get("diverged"):
-            parts.append(f"Order {n}: {meta['diverged']}.")
-        elif acc and acc[1]["pays"]:
-            parts.append(f"Order {n}: the co-optimised move pays in the flow: "
-                         f"{_fmt(acc[1]['lam'])} of it accepted, H2/H2,0 "
-                         f"{_fmt(acc[1]['h2_from'])} -> {_fmt(acc[1]['h2'])} (the whole "
-                         f"move {_fmt(acc[1]['h2_full'])}).")
-        elif acc:
-            parts.append(f"Order {n}: no fraction of the ROMs' move lowers the flow H2 "
-                         f"(whole move {_fmt(acc[1]['h2_full'])} against "
-                         f"{_fmt(acc[1]['h2_from'])}); the sensor stays.")
+            parts.append(f"Order {n}: joint move {meta['diverged']}.")
+        if acc:
+            whole = ", ".join(f"{m} {_fmt(v)}" for m, v in acc[1]["h2_full"].items())
+            if acc[1]["pays"]:
+                xy = tuple(round(float(v), 4) for v in acc[0]["position"])
+                parts.append(f"Order {n}: the co-optimisation pays in the flow: "
+                             f"{_fmt(acc[1]['lam'])} of the {acc[1]['move']} move accepted, "
+                             f"sensor at {xy}, H2/H2,0 {_fmt(acc[1]['h2_from'])} -> "
+                             f"{_fmt(acc[1]['h2'])} (whole moves: {whole}).")
+            else:
+                parts.append(f"Order {n}: no fraction of the ROMs' moves lowers the flow H2 "
+                             f"(whole moves: {whole}; the design {_fmt(acc[1]['h2_from'])}); "
+                             "the sensor stays.")
         if nb is not None and not (acc and acc[1]["pays"]):
             narr, nmeta = nb
             name = f"ROM design K{n}"
@@ -560,8 +571,11 @@ def sensor_rows(res: object, by: dict[str, dict], paper: dict
                     f"For the design as it is, neighbour {labels[k]} is better "
                     f"({_fmt(h[k])} against {_fmt(h[0])} at the original).")
         out.append(entry)
-    text = ("The co-optimised sensor move (position and controller together) is accepted "
-            "by the flow at the fractions of the designs' steps, the design at the original "
-            "position included, each point the exact closed loop of the probe impulse "
-            "responses there. " + " ".join(parts)) if parts else ""
+    text = ("Two moves come from the ROMs, the paper's joint move of position and "
+            "controller and the position alone with the designed controller held (the "
+            "frequency-specific ROMs see the loop only in the band, so a controller they "
+            "retune can lose off the band what it gains in it); the flow accepts the best "
+            "point at the fractions of the designs' steps along either, the design at the "
+            "original position included, each point the exact closed loop of the probe "
+            "impulse responses there. " + " ".join(parts)) if parts else ""
     return rows, text, out

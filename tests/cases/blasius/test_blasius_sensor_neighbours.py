@@ -105,32 +105,40 @@ def _h2_gain(cy: list[float], k: float) -> float:
     return h2_norm(Tz) / h2_norm(P[1, 0])
 
 
-def test_the_flow_accepts_the_best_fraction_of_a_sensor_move():
-    # the move goes from the sensor at x3 towards the disturbance mode x1 with the gain
-    # changed along: at each fraction the exact H2 of that position and gain (brute force
-    # by Lyapunov) decides; the step must return the fraction with the lowest of them
+def test_the_flow_accepts_the_best_point_of_the_sensor_moves():
+    # the joint move goes from the sensor at x3 towards the disturbance mode x1 with the
+    # gain changed along; the position move goes the same way with the gain held. At each
+    # fraction the exact H2 of that position and gain (brute force by Lyapunov) decides;
+    # the step must return the point with the lowest of them
     Y = era_markov(_plant([0.0, 0.0, 1.0]), N)
     rows = [[0.0, 0.0, 1.0], [0.5, 0.0, 0.6], [1.0, 0.0, 0.2]]
-    labels = ["original", "K0 move 0.5", "K0 move 1"]
-    pw, pa = _probe_set(rows)
+    labels = ["original", "K0 move 0.5", "K0 move 1", "K0 position move 0.5",
+              "K0 position move 1"]
+    pw, pa = _probe_set(rows + rows[1:])
     k0, k1 = -0.2, -0.6
-    arr, meta = ss.step_sensor_accept(Y, pw, pa, labels, 0, [k0], [], [k1], [], [0.5, 1.0],
-                                      _cfg())
-    want = [_h2_gain(rows[0], k0), _h2_gain(rows[1], 0.5 * (k0 + k1)), _h2_gain(rows[2], k1)]
+    arr, meta = ss.step_sensor_accept(Y, pw, pa, labels, 0, [k0], [],
+                                      {"joint": ([k1], []), "position": ([k0], [])},
+                                      [0.5, 1.0], _cfg())
+    want = [[_h2_gain(rows[0], k0), _h2_gain(rows[1], 0.5 * (k0 + k1)), _h2_gain(rows[2], k1)],
+            [_h2_gain(rows[0], k0), _h2_gain(rows[1], k0), _h2_gain(rows[2], k0)]]
     np.testing.assert_allclose(arr["h2"], want, rtol=1e-6)
-    best = int(np.argmin(want))
-    assert best == 1           # here half the move beats both ends (0.394 / 0.724 / 0.574)
-    assert meta["lam"] == 0.5 and meta["pays"] is True
-    assert meta["h2_from"] == pytest.approx(want[0]) and meta["h2_full"] == pytest.approx(want[2])
-    np.testing.assert_allclose(arr["position"], pw["probes"][best])
-    assert arr["b"][0] == pytest.approx([k0, 0.5 * (k0 + k1), k1][best])
-    # a move that only hurts (towards a sensor that sees less) is refused: fraction 0 kept
+    # here half the joint move beats both its ends and the position move (0.394 / 0.724 /
+    # 0.574 joint)
+    assert np.argmin(want[0]) == 1 and want[0][1] < min(want[1])
+    assert meta["move"] == "joint" and meta["lam"] == 0.5 and meta["pays"] is True
+    assert meta["h2_from"] == pytest.approx(want[0][0])
+    assert meta["h2_full"] == pytest.approx({"joint": want[0][2], "position": want[1][2]})
+    np.testing.assert_allclose(arr["position"], pw["probes"][1])
+    assert arr["b"][0] == pytest.approx(0.5 * (k0 + k1))
+    # moves that only hurt (towards sensors that see less) are refused: fraction 0 kept
     worse = [[0.0, 0.0, 1.0], [0.0, 0.0, 0.7], [0.0, 0.0, 0.3]]
-    pw2, pa2 = _probe_set(worse)
-    arr2, meta2 = ss.step_sensor_accept(Y, pw2, pa2, labels, 0, [-0.9], [], [0.5], [],
+    pw2, pa2 = _probe_set(worse + worse[1:])
+    arr2, meta2 = ss.step_sensor_accept(Y, pw2, pa2, labels, 0, [-0.9], [],
+                                        {"joint": ([0.5], []), "position": ([-0.9], [])},
                                         [0.5, 1.0], _cfg())
     want2 = [_h2_gain(worse[0], -0.9), _h2_gain(worse[1], -0.2), _h2_gain(worse[2], 0.5)]
-    np.testing.assert_allclose(arr2["h2"], want2, rtol=1e-6)
-    assert want2[0] < min(want2[1:])
-    assert meta2["lam"] == 0.0 and meta2["pays"] is False
+    np.testing.assert_allclose(arr2["h2"][0], want2, rtol=1e-6)
+    assert want2[0] < min(want2[1:]) and want2[0] < np.min(arr2["h2"][1, 1:])
+    assert meta2["lam"] == 0.0 and meta2["move"] == "" and meta2["pays"] is False
     np.testing.assert_allclose(arr2["position"], pw2["probes"][0])
+    assert arr2["b"][0] == -0.9
