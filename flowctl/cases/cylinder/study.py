@@ -133,8 +133,9 @@ DEFAULTS: dict[str, Any] = {
                  # the policy's cost on the ROM: "paper" int (up1^2 + up2^2) dt with up the
                  # velocity minus its uncontrolled mean; "fluctuation" the same about the
                  # window's own mean (flowctl.design.wake_cost centered=True), which does not
-                 # charge a control for moving the mean wake
-                 "cost": "paper"},
+                 # charge a control for moving the mean wake; cost_t0: start of its window
+                 # (0 = episode.t_on, the paper's), later leaves the switch-on transient out
+                 "cost": "paper", "cost_t0": 0.0},
     "pod": {"enabled": True, "r_a": 6, "r_c": 20,
             "reg_rel": [1.0e-6, 1.0e-5, 1.0e-4, 1.0e-3, 1.0e-2], "adaptive": False,
             "modes": ["open_loop", "mixed"], "stabilized": False},
@@ -183,6 +184,7 @@ RANGES: dict[str, tuple[float | None, float | None]] = {
     "adaptive.tau": (1e-12, None), "adaptive.grid": (2, 1001), "adaptive.seed": (0, None),
     "adaptive.validation": (0.0, 0.5), "adaptive.patience": (0, 10**6),
     "adaptive.ensemble": (1, 10), "adaptive.disagreement_weight": (0.0, None),
+    "adaptive.cost_t0": (0.0, None),
     "pod.r_a": (1, 500), "pod.r_c": (1, 500), "pod.reg_rel": (0.0, 1.0),
     "pressure.hidden": (1, 4096), "pressure.epochs": (1, 10**6), "pressure.lr": (1e-12, 1.0),
     "pressure.seed": (0, None), "pressure.holdout": (0.05, 0.5),
@@ -268,6 +270,10 @@ def load_study_config(source: Any = None) -> tuple[dict[str, Any], str, Any]:
         if bad or not cfg[sec][key]:
             raise ValueError(f"config key {name!r} must be a non-empty list of {MODES}, "
                              f"got {cfg[sec][key]!r}")
+    if ad["cost_t0"] and not ep["t_on"] <= ad["cost_t0"] < (cfg["rom"]["t_end"]
+                                                             or ep["duration"]):
+        raise ValueError("config key 'adaptive.cost_t0' must be 0 (episode.t_on) or lie in "
+                         "[episode.t_on, rom.t_end)")
     if ad["cost"] not in ("paper", "fluctuation"):
         raise ValueError("config key 'adaptive.cost' must be 'paper' or 'fluctuation', got "
                          f"{ad['cost']!r}")

@@ -386,12 +386,13 @@ def adaptive_run(cfg: dict, case: Any, root: Path, resume: bool, spec: dict,
     up_unc = torch.as_tensor(np.asarray(d0[0].q, float) @ spec["C_perf"].T)
     t_rec = np.asarray(d0[0].t, float)
     centered = ad["cost"] == "fluctuation"
-    J_ref = float(wake_cost(up_unc[:, 0], up_unc[:, 1], h, t_on, t_first=float(t_rec[0]),
+    t_cost = float(ad["cost_t0"]) or t_on
+    J_ref = float(wake_cost(up_unc[:, 0], up_unc[:, 1], h, t_cost, t_first=float(t_rec[0]),
                             centered=centered))
 
     def rom_cost(q: torch.Tensor, a: torch.Tensor, t: np.ndarray) -> torch.Tensor:
         up = q @ C_perf.T
-        return wake_cost(up[..., 0], up[..., 1], float(t[1] - t[0]), t_on,
+        return wake_cost(up[..., 0], up[..., 1], float(t[1] - t[0]), t_cost,
                          t_first=float(t[0]), centered=centered) / (J_ref * max(q.shape[0], 1))
 
     def law(policy: Any) -> Any:
@@ -474,7 +475,7 @@ def adaptive_run(cfg: dict, case: Any, root: Path, resume: bool, spec: dict,
                    "q_max": q_max, "rom_every": rom_every, "cd0": cd0, "J_ref": J_ref,
                    "y_bar": y_bar_law.tolist(), "feedback_kind": fb_kind,
                    "C_perf": np.asarray(spec["C_perf"], float).tolist(),
-                   "cost": str(ad["cost"])})
+                   "cost": str(ad["cost"]), "cost_t0": t_cost})
     wall = time.perf_counter() - t0
     # each episode's ROM on the CFD data of its own deployment (held out from its training)
     diag = heldout_diagnostics(result, spec["model"], rom_cost, spec["C_fb"],
