@@ -37,6 +37,8 @@ else:  # pragma: no cover
     ({"gain": {"margin": 1.5}}, "gain.margin"),
     ({"adaptive": {"disagreement_weight": 1.0}}, "adaptive.disagreement_weight"),  # 1 model
     ({"adaptive": {"ensemble": 11}}, "adaptive.ensemble"),
+    ({"adaptive": {"cost": "drag"}}, "adaptive.cost"),
+    ({"adaptive": {"cost_t0": 10.0}}, "adaptive.cost_t0"),          # before the control
     ({"node": {"validation": 0.2}}, "node.validation"),              # without patience
     ({"pressure": {"enabled": True}, "adaptive": {"enabled": False}}, "pressure.enabled"),
     ({"pressure": {"modes": ["sideways"]}}, "pressure.modes"),

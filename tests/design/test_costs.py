@@ -77,6 +77,27 @@ def test_wake_cost():
     assert float(wake_cost(u1, u2, dt, t0=40.0, t_first=10.0)) == pytest.approx(45.0)
 
 
+def test_wake_cost_centered_charges_the_fluctuation_only():
+    # a mean shift (the paper's cost charges it: (2^2 + 1^2) x 45 on top) is free for the
+    # centred cost; over whole periods the window means of sin and cos are 0, so it keeps
+    # the fluctuation's integral 45 (2 pi-periodic signals, 45 / (2 pi) periods: the
+    # window mean of a partial period is not 0, hence the window of 14 whole periods)
+    t0, t1, n = 30.0, 30.0 + 14 * 2 * np.pi, 120001
+    dt = t1 / (n - 1)
+    t = torch.linspace(0.0, t1, n, dtype=F64)
+    u1, u2 = 2.0 + torch.sin(t), -1.0 + torch.cos(t)
+    span = t1 - t0
+    shifted = float(wake_cost(u1, u2, dt, t0=t0))
+    assert shifted == pytest.approx(5.0 * span + span, rel=1e-4)
+    assert float(wake_cost(u1, u2, dt, t0=t0, centered=True)) == pytest.approx(span, rel=1e-4)
+    # a steady signal has zero centred cost; batches are centred member by member
+    steady = torch.stack([torch.full_like(t, 3.0), torch.full_like(t, -2.0)])
+    per = wake_cost(steady, steady, dt, t0=t0, reduction="none", centered=True)
+    np.testing.assert_allclose(per.numpy(), [0.0, 0.0], atol=1e-9)
+    with pytest.raises(TypeError, match="centered"):
+        wake_cost(u1, u2, dt, centered="yes")
+
+
 def test_cost_bad_input():
     u = torch.zeros(101, dtype=F64)
     with pytest.raises(ValueError, match="horizon"):
