@@ -562,8 +562,14 @@ def _pipeline(cfg: dict, flow: BlasiusConfig, R: StepRunner, states: Path, *, re
         pw, pa = ({"probes": np.asarray(b4[k][0]["probes"])[:n_neigh],
                    "y_probe": np.asarray(b4[k][0]["y_probe"])[:n_neigh]}
                   for k in ("probes_w", "probes_a"))
-        neighbours = R.step("sensor_neighbours", ssn.step_sensor_neighbours, Y, pw, pa,
-                            probe_labels[:n_neigh], ctrl, opt_start, cfg)
+        # one task per order (each re-tunes its order at every position), run in parallel
+        # and joined into one table; the controllers as they are go with the first
+        tasks = [(f"sensor_neighbours_K{n}", ssn.step_sensor_neighbours,
+                  (Y, pw, pa, probe_labels[:n_neigh], ctrl if j == 0 else {},
+                   {n: opt_start[n]}, cfg), {}, ())
+                 for j, n in enumerate(sorted(opt_start))]
+        parts = R.batch(tasks, "sensor positions: re-tuning")
+        neighbours = ssn.merge_neighbours([parts[t[0]] for t in tasks])
 
     # ---- model error in the design band: amplitude ratio with the baseline K0 at each F
     band = band_errors(era_arr, cdt, k0, roms, runs, q0s, Fs, refs, flow, cfg)

@@ -33,8 +33,9 @@ import numpy as np
 
 from flowctl._validation import as_finite_array, check_choice, finite_real, nonneg_int
 
-__all__ = ["local_spacing", "move_label", "move_positions", "neighbour_positions",
-           "probe_markov", "step_sensor_accept", "step_sensor_neighbours"]
+__all__ = ["local_spacing", "merge_neighbours", "move_label", "move_positions",
+           "neighbour_positions", "probe_markov", "step_sensor_accept",
+           "step_sensor_neighbours"]
 
 # relative H2 difference below which two positions count as equally good: the stopping
 # tolerance of the pattern search that re-tunes the controller (study_optimum.search_order)
@@ -398,3 +399,47 @@ def step_sensor_neighbours(Y: np.ndarray, probes_w: dict, probes_a: dict, labels
     arrays = {"positions": pos, "h2_fixed": h_fixed, "h2_tuned": h_tuned, **tuned}
     return arrays, {"labels": list(labels), "controllers": names, "orders": orders,
                     "best": best, "flow_runs": 0}
+
+
+def merge_neighbours(parts: list[tuple[dict, dict]]) -> tuple[dict, dict]:
+    """Join :func:`step_sensor_neighbours` results of the same positions into one.
+
+    Parameters
+    ----------
+    parts : list of (dict, dict)
+        Results for disjoint controllers and orders at the same positions (e.g. one per
+        order, computed in parallel).
+
+    Returns
+    -------
+    (dict, dict)
+        As one call with all the controllers and orders would give: ``h2_fixed`` and
+        ``h2_tuned`` columns side by side, ``controllers``, ``orders`` and ``best`` joined.
+    """
+    if not parts:
+        raise ValueError("parts must hold at least one result")
+    pos = np.asarray(parts[0][0]["positions"], float)
+    labels = list(parts[0][1]["labels"])
+    arrays: dict[str, np.ndarray] = {"positions": pos}
+    names: list[str] = []
+    orders: list[int] = []
+    best: dict = {}
+    fixed, tuned = [], []
+    for arr, meta in parts:
+        if list(meta["labels"]) != labels or np.shape(arr["positions"]) != pos.shape \
+                or not np.array_equal(np.asarray(arr["positions"], float), pos):
+            raise ValueError("parts must describe the same positions")
+        clash = set(meta["controllers"]) & set(names) or set(meta["orders"]) & set(orders)
+        if clash:
+            raise ValueError(f"parts must hold disjoint controllers and orders, both hold "
+                             f"{sorted(map(str, clash))}")
+        names += list(meta["controllers"])
+        orders += [int(n) for n in meta["orders"]]
+        best.update(meta["best"])
+        fixed.append(np.asarray(arr["h2_fixed"], float).reshape(pos.shape[0], -1))
+        tuned.append(np.asarray(arr["h2_tuned"], float).reshape(pos.shape[0], -1))
+        arrays.update({k: v for k, v in arr.items() if k.startswith(("b_tuned_", "a_tuned_"))})
+    arrays["h2_fixed"] = np.concatenate(fixed, axis=1)
+    arrays["h2_tuned"] = np.concatenate(tuned, axis=1)
+    return arrays, {"labels": labels, "controllers": names, "orders": orders,
+                    "best": {k: best[k] for k in sorted(best, key=int)}, "flow_runs": 0}

@@ -63,6 +63,7 @@ ROWS = [
     ("move_positions", lambda: S.move_positions([1.0, 1.0], {0: [1.0, 1.2]}, [0.0, 1.0]),
      ValueError, "fractions"),
     ("move_label", lambda: S.move_label(1, 0.5, "other"), ValueError, "move"),
+    ("merge_neighbours", lambda: S.merge_neighbours([]), ValueError, "parts"),
     ("step_sensor_accept", lambda: S.step_sensor_accept(Y, FINE, FINE, ["a"], 0, [1.0], [],
                                                         {"joint": ([1.0], [])}, [1.0], CFG),
      ValueError, "labels"),

@@ -142,3 +142,23 @@ def test_the_flow_accepts_the_best_point_of_the_sensor_moves():
     assert meta2["lam"] == 0.0 and meta2["move"] == "" and meta2["pays"] is False
     np.testing.assert_allclose(arr2["position"], pw2["probes"][0])
     assert arr2["b"][0] == -0.9
+
+
+def test_results_per_order_join_into_the_single_call():
+    # two orders re-tuned in separate calls (the study runs them in parallel) and joined
+    # must equal one call with both
+    Y = era_markov(_plant([0.0, 0.0, 1.0]), N)
+    pw, pa = _probe_set([[0.0, 0.0, 1.0], [1.0, 0.0, 0.05], [0.5, 0.0, 0.6]])
+    labels = ["original", "x+1", "x-1"]
+    ctrl = {"K0": (0, [-0.2], []), "K1": (1, [-0.2, 0.05], [-0.3])}
+    opt = {0: ([-0.2], []), 1: ([-0.2, 0.05], [-0.3])}
+    whole = ss.step_sensor_neighbours(Y, pw, pa, labels, ctrl, opt, _cfg())
+    parts = [ss.step_sensor_neighbours(Y, pw, pa, labels, ctrl, {0: opt[0]}, _cfg()),
+             ss.step_sensor_neighbours(Y, pw, pa, labels, {}, {1: opt[1]}, _cfg())]
+    arr, meta = ss.merge_neighbours(parts)
+    assert meta == whole[1]
+    assert set(arr) == set(whole[0])
+    for k in arr:
+        np.testing.assert_array_equal(arr[k], whole[0][k])
+    with pytest.raises(ValueError, match="disjoint"):
+        ss.merge_neighbours([parts[0], parts[0]])
