@@ -693,7 +693,17 @@ def write_outputs(ctx: StudyContext, res: CylinderResults, info: RunInfo) -> dic
            f"{acc['opposition']['node']['rel_error']:.3g}. The adaptive loops start from this "
            "model.")
     R.figure(figs["ss_accuracy"], "Linear vs NODE-corrected SS-ROM against the CFD (up1, up2)")
-    R.text(f"Adaptive loop: {res.adaptive_status}.")
+    ad = cfg["adaptive"]
+    t_cost = float(ad.get("cost_t0", 0.0)) or float(ep["t_on"])
+    R.text(f"Adaptive loop: {res.adaptive_status}. The policy's cost on the ROM: "
+           + ("the fluctuation of up1, up2 about their own mean over the window, "
+              "int (up - <up>)^2 dt (adaptive.cost = 'fluctuation'; the paper's "
+              "int up^2 dt, up the velocity minus its uncontrolled mean, also charges a "
+              "change of the mean wake, which a drag-reducing control makes)"
+              if ad.get("cost") == "fluctuation" else
+              "the paper's int (up1^2 + up2^2) dt, up the velocity minus its uncontrolled "
+              "mean (adaptive.cost = 'paper')")
+           + f", from t = {t_cost:g} to the end of the ROM horizon.")
     if ep_rows:
         R.table(ep_rows, caption="Per-episode drag C_D/C_D0 of every loop (sustained window "
                 "and the paper's)")
