@@ -15,8 +15,10 @@ controller sustains:
    CFD without a ROM (:mod:`.study_reference`);
 4. ``D_0`` = [uncontrolled, opposition], OpInf ``A, B`` on it, the NODE correction trained on
    it (linear vs NODE prediction of up1, up2 against the CFD), then the adaptive ROM-based RL
-   loop (:func:`flowctl.design.adaptive.adaptive_loop`) with the paper's MLP policy, wake cost
-   and CFD deployments, in each configured mode; each episode's ROM is scored on the
+   loop (:func:`flowctl.design.adaptive.adaptive_loop`) with the paper's MLP policy, the wake
+   cost (by default its fluctuation part, ``adaptive.cost``; the paper's cost also charges
+   the change of the mean wake that a drag-reducing control makes) and CFD deployments, in
+   each configured mode; each episode's ROM is scored on the
    deployment it had not seen (:mod:`flowctl.design.adaptive_diagnostics`);
    optionally (``[pressure]``, paper appendix D) the same loop on wall-pressure feedback
    ``[p1 - p4, p2 - p3]`` through a map ``g(q_r)`` trained by supervised learning
@@ -133,9 +135,15 @@ DEFAULTS: dict[str, Any] = {
                  # the policy's cost on the ROM: "paper" int (up1^2 + up2^2) dt with up the
                  # velocity minus its uncontrolled mean; "fluctuation" the same about the
                  # window's own mean (flowctl.design.wake_cost centered=True), which does not
-                 # charge a control for moving the mean wake; cost_t0: start of its window
-                 # (0 = episode.t_on, the paper's), later leaves the switch-on transient out
-                 "cost": "paper", "cost_t0": 0.0},
+                 # charge a control for moving the mean wake. The paper's cost is not least
+                 # at the drag's physical limit: on the default grid the steady symmetric
+                 # flow has up = 0.313 at both sensors against the uncontrolled mean 0.71,
+                 # a paper cost rate 2.1x the uncontrolled flow's (0.311 vs 0.145); the
+                 # fluctuation cost is 0 there. Measured on the default grid (final
+                 # evaluation 80-180, 5 episodes): open loop 6.86 % against 6.27 % with the
+                 # paper's cost, mixed 6.74 % against 6.12 % (details in the preset).
+                 # cost_t0: start of its window (0 = episode.t_on, the paper's)
+                 "cost": "fluctuation", "cost_t0": 0.0},
     "pod": {"enabled": True, "r_a": 6, "r_c": 20,
             "reg_rel": [1.0e-6, 1.0e-5, 1.0e-4, 1.0e-3, 1.0e-2], "adaptive": False,
             "modes": ["open_loop", "mixed"], "stabilized": False},
