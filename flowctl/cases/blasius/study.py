@@ -39,9 +39,12 @@ near-neutral modes with negligible residues are removed
 scaled by the uncontrolled amplitude (:mod:`flowctl.cases.blasius.study_rom`); the paper's
 Gaussian sensor widths are widened to the grid spacing (``sensor.widen_to_grid``).
 
-Measured on the default grid (shared 2-core machine, load ~12): the two open-loop impulse
-responses (7500 steps each, in parallel) took 387 s; ERA 1.5 s (155 states, fit error
-1.6e-6); the order-0 baseline 26 s; the H2-optimal controller 8 s.
+Measured on the default grid (2-core machine, nothing else running, from an empty run
+directory): the whole study 644 s wall (93,772 flow time units); the two open-loop impulse
+responses (3430 samples each, in parallel) 23 s each; ERA 0.15 s (106 states, fit error
+6.4e-3); the ERA + systune baselines of orders 0 / 1 / 2 1.0 / 36 / 30 s; the H2-optimal
+controller 0.4 s and its rho family 2.9 s; the flow optima of orders 1 and 2 16 s each;
+the re-tuning at the sensor positions 10 / 29 / 18 s (orders 0 / 1 / 2, in parallel).
 """
 
 from __future__ import annotations
