@@ -306,7 +306,8 @@ def test_quick_study_writes_every_artefact(quick_run):
                  "design_K0", "design_K1", "design_K2", "clir_design_K0", "clir_baseline_K0",
                  "flow_kp0", "sensor_K0", "clir_sensor_K0", "flow_optimum_K0",
                  "flow_optimum_K2", "clir_optimum_K1", "accept_K1_ep1", "h2_robust",
-                 "clir_h2_robust", "probes_w", "probes_a", "sensor_neighbours"):
+                 "clir_h2_robust", "probes_w", "probes_a", "sensor_neighbours_K0",
+                 "sensor_neighbours_K2", "sensor_position_K1", "sensor_accept_K2"):
         assert (out / "data" / f"{step}.npz").is_file(), step
         assert (out / "data" / f"{step}.json").is_file(), step
     for fig in ("impulse_responses", "kp_sweep", "bode_proportional", "bode_designs",
