@@ -571,8 +571,9 @@ def _pipeline(cfg: dict, flow: BlasiusConfig, R: StepRunner, states: Path, *, re
                   (Y, pw, pa, probe_labels[:n_neigh], ctrl if j == 0 else {},
                    {n: opt_start[n]}, cfg), {}, ())
                  for j, n in enumerate(sorted(opt_start))]
-        parts = R.batch(tasks, "sensor positions: re-tuning")
-        neighbours = ssn.merge_neighbours([parts[t[0]] for t in tasks])
+        if tasks:
+            parts = R.batch(tasks, "sensor positions: re-tuning")
+            neighbours = ssn.merge_neighbours([parts[t[0]] for t in tasks])
 
     # ---- model error in the design band: amplitude ratio with the baseline K0 at each F
     band = band_errors(era_arr, cdt, k0, roms, runs, q0s, Fs, refs, flow, cfg)
