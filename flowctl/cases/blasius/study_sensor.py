@@ -194,6 +194,17 @@ def _fractions(fractions: Any) -> np.ndarray:
     return np.sort(fr)
 
 
+def _probe_records(probes_w: dict, probes_a: dict, labels: list[str]
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    # positions (p, 2) and the records from w and a (p, N), checked against each other
+    pos = as_finite_array(probes_w["probes"], "probes_w['probes']", ndim=2)
+    yw = as_finite_array(probes_w["y_probe"], "probes_w['y_probe']", ndim=2)
+    ya = as_finite_array(probes_a["y_probe"], "probes_a['y_probe']", ndim=2)
+    if yw.shape != ya.shape or yw.shape[0] != pos.shape[0] or len(labels) != pos.shape[0]:
+        raise ValueError("probes_w, probes_a and labels must describe the same positions")
+    return pos, yw, ya
+
+
 def step_sensor_accept(Y: np.ndarray, probes_w: dict, probes_a: dict, labels: list[str],
                        order: int, b0: Any, a0: Any, moves: dict[str, tuple[Any, Any]],
                        fractions: Any, cfg: dict) -> tuple[dict, dict]:
@@ -243,11 +254,7 @@ def step_sensor_accept(Y: np.ndarray, probes_w: dict, probes_a: dict, labels: li
 
     n = nonneg_int(order, "order")
     cdt, tol = cfg["impulse"]["sample_dt"], cfg["h2"]["tail_tol"]
-    pos = as_finite_array(probes_w["probes"], "probes_w['probes']", ndim=2)
-    yw = as_finite_array(probes_w["y_probe"], "probes_w['y_probe']", ndim=2)
-    ya = as_finite_array(probes_a["y_probe"], "probes_a['y_probe']", ndim=2)
-    if yw.shape != ya.shape or yw.shape[0] != pos.shape[0] or len(labels) != pos.shape[0]:
-        raise ValueError("probes_w, probes_a and labels must describe the same positions")
+    pos, yw, ya = _probe_records(probes_w, probes_a, labels)
     c0 = np.concatenate([np.ravel(b0), np.ravel(a0)]).astype(float)
     if c0.size != 2 * n + 1:
         raise ValueError(f"b0, a0 must have {n + 1} + {n} coefficients for order {n}, got "
@@ -361,11 +368,7 @@ def step_sensor_neighbours(Y: np.ndarray, probes_w: dict, probes_a: dict, labels
     # re-tuning is local: the starts (the optimum at the original position) and a pattern
     # search, no global CMA-ES stage
     opt["max_evals"] = 0
-    pos = as_finite_array(probes_w["probes"], "probes_w['probes']", ndim=2)
-    yw = as_finite_array(probes_w["y_probe"], "probes_w['y_probe']", ndim=2)
-    ya = as_finite_array(probes_a["y_probe"], "probes_a['y_probe']", ndim=2)
-    if yw.shape != ya.shape or yw.shape[0] != pos.shape[0] or len(labels) != pos.shape[0]:
-        raise ValueError("probes_w, probes_a and labels must describe the same positions")
+    pos, yw, ya = _probe_records(probes_w, probes_a, labels)
     z_unc = np.asarray(Y[1, 0], float)
     names = list(controllers)
     orders = sorted(optima)
