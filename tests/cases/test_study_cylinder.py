@@ -39,6 +39,11 @@ else:  # pragma: no cover
     ({"adaptive": {"ensemble": 11}}, "adaptive.ensemble"),
     ({"adaptive": {"cost": "drag"}}, "adaptive.cost"),
     ({"adaptive": {"cost_t0": 10.0}}, "adaptive.cost_t0"),          # before the control
+    ({"adaptive": {"gain_search": -1}}, "adaptive.gain_search"),
+    ({"adaptive": {"gain_search": 2.5}}, "adaptive.gain_search"),
+    ({"adaptive": {"gain_range": [2.0, 0.5]}}, "adaptive.gain_range"),
+    ({"adaptive": {"gain_range": [0.0, 2.0]}}, "adaptive.gain_range"),
+    ({"adaptive": {"gain_range": [0.5, float("nan")]}}, "adaptive.gain_range"),
     ({"node": {"validation": 0.2}}, "node.validation"),              # without patience
     ({"pressure": {"enabled": True}, "adaptive": {"enabled": False}}, "pressure.enabled"),
     ({"pressure": {"modes": ["sideways"]}}, "pressure.modes"),
@@ -201,6 +206,76 @@ def test_golden_section_finds_a_known_minimum():
     assert golden_section(f, 0.0, 1.0, 1)[0] == pytest.approx(1 - 0.6180339887498949)
     with pytest.raises(ValueError, match="n must"):
         golden_section(f, 0.0, 1.0, 0)
+
+
+def _synthetic_gain_flow(monkeypatch, g_best, calls):
+    """sf.run_episode replaced by a flow whose sustained drag is least at scale g_best."""
+    def run_episode(ccfg, duration, *, t_on, rom_every, controller=None, state=None,
+                    t_state=0.0, label="", **kw):
+        g = float(controller.action_scale)
+        # the controller passed is the loop's law scaled: g times the policy's output
+        y = np.array([0.3, -0.2])
+        with torch.no_grad():
+            a0 = float(controller.net(torch.as_tensor(y - controller.y_bar))[0])
+        assert controller(y) == pytest.approx(float(np.clip(g * a0, -0.1, 0.1)))
+        calls.append(g)
+        t = np.linspace(t_state, duration, 401)
+        cd = np.full_like(t, 1.0 - 0.07 + 0.1 * (g - g_best) ** 2)
+        cd[t < t_on] = 1.0
+        return {"t_full": t, "cd_full": cd}, {"flow_time": duration - t_state}
+
+    monkeypatch.setattr(sf, "run_episode", run_episode)
+
+
+@pytest.mark.parametrize("g_best, loop_metric, expect", [
+    (1.4, 0.95, "searched"),    # the flow's best amplitude is 1.4x the loop's
+    (1.0, 0.90, "loop"),        # no searched point beats the loop's own deployment
+])
+def test_gain_search_finds_the_flows_best_scale(tmp_path, monkeypatch, g_best, loop_metric,
+                                                expect):
+    from flowctl.cases.cylinder.config import preset
+    from flowctl.cases.cylinder.study_reference import best_controllers, gain_search_task
+    from flowctl.design.policies import MLPPolicy
+    from flowctl.steps import unpickled
+
+    calls: list[float] = []
+    _synthetic_gain_flow(monkeypatch, g_best, calls)
+    cfg, _, _ = study.load_study_config("quick")
+    cfg["adaptive"]["gain_search"] = 8
+    cfg["adaptive"]["gain_range"] = [0.5, 2.0]
+    ep = cfg["episode"]
+    pol = MLPPolicy(2, 1, hidden=(4,), bound=0.1, seed=0, input_scale=[0.2, 0.3])
+    run = {"policy": pol, "y_bar": np.array([0.01, -0.02]), "feedback": "diff",
+           "best_metric": loop_metric, "best_index": 1}
+    args = (preset("tiny"), cfg, tmp_path, True, 1.0, tmp_path / "state.npz", 10,
+            "SS-ROM open_loop", run)
+    arr, meta = gain_search_task(*args)
+    gs = unpickled(arr)
+    assert meta["n_cfd"] == len(calls) == 8
+    assert gs["flow_time"] == pytest.approx(8 * (ep["duration"] - ep["t_on"]))
+    sus = [r["sustained"] for r in gs["evaluations"]]
+    assert [r["scale"] for r in gs["evaluations"]] == pytest.approx(calls)
+    if expect == "searched":
+        # golden section with 8 points brackets 1.4 to 0.618^7 x 1.5 = 0.05
+        assert gs["scale"] == pytest.approx(1.4, abs=0.05)
+        assert gs["sustained"] == pytest.approx(min(sus))
+    else:
+        assert gs["scale"] == 1.0 and gs["sustained"] == loop_metric
+    # resumed: every run is reused, none is repeated
+    calls.clear()
+    arr2, meta2 = gain_search_task(*args)
+    assert calls == [] and meta2["flow_time_computed"] == 0.0
+    assert unpickled(arr2)["scale"] == gs["scale"]
+    # the method row: the loop's law at the chosen scale, its CFD time with the search
+    res = {"y_bar": run["y_bar"], "unc_meta": {"flow_time": 30.0},
+           "random_meta": {"flow_time": 20.0}, "opp_meta": {"flow_time": 30.0},
+           "opp": None, "adaptive": {"SS-ROM open_loop": {
+               **run, "gain_search": gs, "flow_time": 60.0, "best_cfd": None}}}
+    rows = best_controllers(res, 0.1, 0.1)
+    row = rows["SS-ROM open_loop + CFD gain"]
+    assert row["action_scale"] == gs["scale"] and row["policy"] is pol
+    assert row["design_flow_time"] == pytest.approx(
+        rows["SS-ROM open_loop"]["design_flow_time"] + gs["flow_time"])
 
 
 def test_heldout_diagnostics_bookkeeping():

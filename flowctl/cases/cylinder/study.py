@@ -143,7 +143,18 @@ DEFAULTS: dict[str, Any] = {
                  # evaluation 80-180, 5 episodes): open loop 6.86 % against 6.27 % with the
                  # paper's cost, mixed 6.74 % against 6.12 % (details in the preset).
                  # cost_t0: start of its window (0 = episode.t_on, the paper's)
-                 "cost": "fluctuation", "cost_t0": 0.0},
+                 "cost": "fluctuation", "cost_t0": 0.0,
+                 # the flow's optimum along the gain ray of each loop's best law,
+                 # Q = g pi(y): CFD runs of a golden-section search of g over gain_range
+                 # (0 = off); g = 1 is the loop's own deployment and competes. The ROM's
+                 # cost over the paper's horizon is flat in g where the sustained drag is
+                 # not: on the default grid the open-loop loop's best law scaled by 1, 1.25,
+                 # 1.5, 1.75 gives 6.86, 7.17, 7.34, 4.86 % sustained (80-180), its CFD
+                 # wake cost over 30-75 0.328, 0.316, 0.342, 0.440 of the uncontrolled one
+                 # and the ROM's 0.432, 0.428, 0.476, 0.563, but over 80-130 0.139, 0.110,
+                 # 0.106, 0.219: the amplitude that holds the shedding down longest is
+                 # invisible on the horizon the ROM can predict
+                 "gain_search": 3, "gain_range": [0.5, 2.0]},
     "pod": {"enabled": True, "r_a": 6, "r_c": 20,
             "reg_rel": [1.0e-6, 1.0e-5, 1.0e-4, 1.0e-3, 1.0e-2], "adaptive": False,
             "modes": ["open_loop", "mixed"], "stabilized": False},
@@ -285,6 +296,16 @@ def load_study_config(source: Any = None) -> tuple[dict[str, Any], str, Any]:
     if ad["cost"] not in ("paper", "fluctuation"):
         raise ValueError("config key 'adaptive.cost' must be 'paper' or 'fluctuation', got "
                          f"{ad['cost']!r}")
+    if isinstance(ad["gain_search"], bool) or not isinstance(ad["gain_search"], int) \
+            or ad["gain_search"] < 0:
+        raise ValueError("config key 'adaptive.gain_search' must be an integer >= 0, got "
+                         f"{ad['gain_search']!r}")
+    gr = ad["gain_range"]
+    if not (isinstance(gr, (list, tuple)) and len(gr) == 2
+            and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in gr)
+            and 0.0 < gr[0] < gr[1] < float("inf")):
+        raise ValueError("config key 'adaptive.gain_range' must be [lo, hi] with "
+                         f"0 < lo < hi, got {gr!r}")
     if ad["disagreement_weight"] > 0 and ad["ensemble"] < 2:
         raise ValueError("config key 'adaptive.disagreement_weight' > 0 needs "
                          "'adaptive.ensemble' >= 2")

@@ -436,6 +436,25 @@ def pipeline(ctx: StudyContext) -> CylinderResults:
     bf_m = b3["base_flow"][1]
     res["base_flow"] = {**bf_m, "cd_over_cd0": float(bf_m["cd"]) / cd0}
 
+    # ---- 6b. the flow's optimum along each loop's gain ray (a few CFD runs per loop)
+    if int(cfg["adaptive"]["gain_search"]) > 0:
+        all_loops = dict(res["adaptive"])
+        if res.get("pod"):
+            all_loops.update(res["pod"].get("adaptive", {}))
+        gs_tasks = [Task(f"gain_search_{srf.slug(name)}", srf.gain_search_task,
+                         (case, cfg, root, resume, cd0, on_path, rom_every, name, run),
+                         key=key(*k_d0, "policy", "adaptive", "pod", "pressure",
+                                 extra={"loop": name, "best": run["best_index"]}))
+                    for name, run in all_loops.items()
+                    if run.get("policy") is not None and run["best_index"] >= 0]
+        if gs_tasks:
+            log("the flow's optimum along each loop's gain ray (golden section in the CFD)")
+            b_gs = R.batch(gs_tasks, "gain searches")
+            for name, run in all_loops.items():
+                t = f"gain_search_{srf.slug(name)}"
+                if t in b_gs:
+                    run["gain_search"] = unpickled(b_gs[t][0])
+
     # ---- 7. the final evaluations of each method's best controller, as executor tasks
     methods = srf.best_controllers(res, K, q_max)
     runs = R.batch(srf.final_tasks(case, cfg, root, on_path, rom_every, methods),

@@ -6,6 +6,10 @@
   linear law ``a = k1 y1 + k2 y2`` by Nelder-Mead from ``(K, 0)``; every evaluation is one
   CFD episode from the switch-on state, scored by its sustained drag. Its CFD time units
   are what the ROM-based loop must beat the law at.
+* :func:`gain_search_task`: the flow's own optimum along a designed law's gain ray,
+  ``Q = g pi(y)``, by a golden-section search of ``g`` in the CFD: how far the ROM's choice of
+  the law's amplitude is from the flow's best for the same law shape, and what a few CFD
+  runs add to a ROM design.
 * :func:`base_flow_step`: the steady symmetric flow (selective frequency damping,
   :func:`flowctl.cases.cylinder.base_flow`), the physical floor of drag reduction.
 * :func:`best_controllers` and :func:`final_evaluations`: each method's best controller is
@@ -25,12 +29,18 @@ from typing import Any
 import numpy as np
 
 from flowctl.cases.cylinder import study_flow as sf
-from flowctl.cases.cylinder.controllers import LinearFeedback, load_controller, save_controller
+from flowctl.cases.cylinder.controllers import (
+    CylinderController,
+    LinearFeedback,
+    load_controller,
+    save_controller,
+)
 from flowctl.runstore import RunStore, file_sha256
 from flowctl.steps import StepRunner, Task, pickled
 
-__all__ = ["golden_section", "cfd_reference", "reference_task", "base_flow_step", "base_flow_path",
-           "best_controllers", "final_task", "final_tasks", "final_evaluations", "slug"]
+__all__ = ["golden_section", "cfd_reference", "reference_task", "gain_search_task",
+           "base_flow_step", "base_flow_path", "best_controllers", "final_task", "final_tasks",
+           "final_evaluations", "slug"]
 
 _GOLD = (math.sqrt(5.0) - 1.0) / 2.0
 
@@ -272,6 +282,95 @@ def cfd_reference(ctx: dict[str, Any], *, K_rom: float) -> dict[str, Any]:
             "k_max": k_max}
 
 
+def gain_search_task(case: Any, cfg: dict[str, Any], root: Path, resume: bool, cd0: float,
+                     state_on: Path, rom_every: int, name: str, run: dict[str, Any]
+                     ) -> tuple[dict, dict]:
+    """The flow's optimum along the gain ray of a loop's best law, as an executor task.
+
+    The law ``Q = clip(g pi(y - y_bar), -q_max, q_max)`` with the loop's best policy ``pi``
+    is run in the CFD (one episode from the switch-on state per ``g``, scored by its
+    sustained drag) at the ``adaptive.gain_search`` points of a golden-section search over
+    ``adaptive.gain_range``; ``g = 1`` (the loop's own deployment) is known and competes.
+    The runs are steps of the store ``gain_search_<loop>`` of the run directory.
+
+    Parameters
+    ----------
+    case : CylinderConfig
+    cfg : dict
+        Study configuration.
+    root : Path
+        Run directory.
+    resume : bool
+        Reuse stored evaluations.
+    cd0 : float
+        Uncontrolled mean drag.
+    state_on : Path
+        The switch-on state's file.
+    rom_every : int
+        Solver steps per ROM sample.
+    name : str
+        The loop's method name (e.g. ``'SS-ROM open_loop'``).
+    run : dict
+        The loop's result (:func:`flowctl.cases.cylinder.study_loops.adaptive_run`):
+        ``policy``, ``y_bar``, ``feedback``, ``best_metric``, ``best_index``.
+
+    Returns
+    -------
+    arrays : dict
+        Pickled ``evaluations`` (list of dicts: ``scale``, the metrics of
+        :func:`flowctl.cases.cylinder.study_flow.episode_metrics`, ``flow_time``), ``scale``
+        (the best ``g``, 1.0 when no searched point beats the loop's own), ``sustained``
+        (its sustained ``C_D / C_D0``), ``flow_time`` (CFD time units of the search).
+    meta : dict
+        ``flow_time``, ``flow_time_computed``, ``n_cfd``.
+    """
+    import copy
+
+    import torch
+
+    ep, ad = cfg["episode"], cfg["adaptive"]
+    fb = str(run.get("feedback", "diff"))
+    ccfg = case.replace(feedback=fb)
+    law = CylinderController(run["policy"], np.asarray(run["y_bar"], float), feedback=fb,
+                             q_max=case.q_max, method=name)
+    ckey = _controller_key(law)
+    store = RunStore(root / f"gain_search_{slug(name)}", resume=resume)
+    rows: list[dict[str, Any]] = []
+    n_threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with StepRunner(store, "", restore_nonfinite=True) as R:
+            def evaluate(g: float) -> float:
+                g = round(float(g), 12)
+                lg = copy.copy(law)
+                lg.action_scale = g
+                key = sf.section_key(cfg, "flow", "episode",
+                                     extra={"controller": ckey, "scale": g})
+                arr, meta = R.step(f"scale_{g:.6f}", lambda: sf.run_episode(
+                    ccfg, ep["duration"], t_on=ep["t_on"], rom_every=rom_every,
+                    controller=lg, state=state_on, t_state=ep["t_on"],
+                    label=f"{name} x {g:.4g}"), key=key)
+                m = sf.episode_metrics(np.asarray(arr["t_full"], float),
+                                       np.asarray(arr["cd_full"], float), float(cd0), ep)
+                rows.append({"scale": g, **m, "flow_time": float(meta.get("flow_time", 0.0)),
+                             "diverged": meta.get("diverged")})
+                return m["sustained"]
+
+            lo, hi = (float(v) for v in ad["gain_range"])
+            golden_section(evaluate, lo, hi, int(ad["gain_search"]))
+            new = R.flow_time_new
+    finally:
+        torch.set_num_threads(n_threads)
+    best = min(rows, key=lambda r: (r["sustained"], abs(r["scale"] - 1.0)))
+    scale, sus = best["scale"], best["sustained"]
+    if not sus < float(run["best_metric"]):
+        scale, sus = 1.0, float(run["best_metric"])
+    flow = float(sum(r["flow_time"] for r in rows))
+    return (pickled({"evaluations": rows, "scale": float(scale), "sustained": float(sus),
+                     "flow_time": flow}),
+            {"flow_time": flow, "flow_time_computed": float(new), "n_cfd": len(rows)})
+
+
 def base_flow_step(case: Any) -> tuple[dict, dict]:
     """The steady symmetric base flow's drag (cached on disk by the case), as a RunStore step.
 
@@ -370,6 +469,14 @@ def best_controllers(res: dict[str, Any], K: float, q_max: float) -> dict[str, d
                      "feedback": run.get("feedback", "diff"),
                      "action_scale": 1.0, "design_flow_time": d0 + float(run["flow_time"]),
                      "deploy": run.get("best_cfd"), "note": f"episode {run['best_index']}"}
+        gs = run.get("gain_search")
+        if gs is not None:
+            out[f"{name} + CFD gain"] = {
+                "policy": run["policy"], "y_bar": np.asarray(run.get("y_bar", y_bar), float),
+                "feedback": run.get("feedback", "diff"), "action_scale": float(gs["scale"]),
+                "design_flow_time": d0 + float(run["flow_time"]) + float(gs["flow_time"]),
+                "deploy": None,
+                "note": f"episode {run['best_index']}, g = {gs['scale']:.4g}"}
     drl = res.get("drl") or {}
     for alg in ("td3", "sac"):
         d = drl.get(alg)

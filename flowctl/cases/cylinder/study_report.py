@@ -593,6 +593,16 @@ def write_outputs(ctx: StudyContext, res: CylinderResults, info: RunInfo) -> dic
                             "best_index": run["best_index"], "best_metric": run["best_metric"],
                             "best_drag_reduction": 1 - run["best_metric"],
                             "deployments_run": run["deployments_run"],
+                            "gain_search": None if run.get("gain_search") is None else {
+                                "scale": run["gain_search"]["scale"],
+                                "sustained_drag_reduction":
+                                    1.0 - run["gain_search"]["sustained"],
+                                "scales": [r["scale"] for r in
+                                           run["gain_search"]["evaluations"]],
+                                "sustained_drag_reductions": [
+                                    1.0 - r["sustained"] for r in
+                                    run["gain_search"]["evaluations"]],
+                                "cfd_time_units": run["gain_search"]["flow_time"]},
                             "wall_s": run["wall_s"]} for name, run in _all_loops(res).items()},
         "pod": None if not pod else {
             "r_a": pod["basis_meta"]["r_a"], "r_c": pod["basis_meta"]["r_c"],
@@ -648,6 +658,17 @@ def write_outputs(ctx: StudyContext, res: CylinderResults, info: RunInfo) -> dic
                "one; its rank correlation with the sustained drag reduction over these laws "
                f"(Spearman) is {res.reference.get('cost_alignment', float('nan')):.3g}.")
         R.table(r_rows, caption="CFD-side search: every evaluation (sustained window)")
+    g_rows = ss.gain_search_rows(_all_loops(res))
+    if g_rows:
+        ad = cfg["adaptive"]
+        R.text("The flow's optimum along each loop's gain ray: the loop's best law scaled, "
+               f"Q = g pi(y), run in the CFD at {ad['gain_search']} points of a golden-section "
+               f"search over {ad['gain_range'][0]:g} <= g <= {ad['gain_range'][1]:g} (g = 1: "
+               "the loop's own deployment). It measures how far the ROM's choice of the "
+               "law's amplitude is from the flow's best for the same shape; the method rows "
+               "'... + CFD gain' are these laws, their design CFD time includes the search.")
+        write_table(g_rows, tables / "gain_search")
+        R.table(g_rows, caption="Gain-ray search in the CFD (sustained window of each run)")
     R.heading("1. Uncontrolled flow")
     R.text(f"C_D0 = {res.cd0:.4f} (mean over the {cfg['episode']['duration']:g}-unit "
            f"uncontrolled episode; {res.cd0_metric_window:.4f} over the metric window "

@@ -138,6 +138,39 @@ def heldout_rows(loops: dict[str, Any]) -> list[dict[str, Any]]:
     return rows
 
 
+def gain_search_rows(loops: dict[str, Any]) -> list[dict[str, Any]]:
+    """Per loop: its best law at ``g = 1`` and every CFD run of its gain-ray search.
+
+    Parameters
+    ----------
+    loops : dict
+        Loop name -> loop result (with ``gain_search`` when the search ran).
+
+    Returns
+    -------
+    list of dict
+        ``loop``, ``scale`` (``g``), ``sustained_reduction_pct`` (episode's sustained
+        window), ``paper_window_reduction_pct``, ``cfd_time``, ``chosen``; empty when no
+        loop ran a search.
+    """
+    rows: list[dict[str, Any]] = []
+    for name, run in loops.items():
+        gs = run.get("gain_search")
+        if gs is None:
+            continue
+        best = run["episodes"][run["best_index"]]
+        pw = best["info"].get("deploy", {}).get("metric_paper_window", float("nan"))
+        pts = [{"scale": 1.0, "sustained": float(run["best_metric"]), "paper": float(pw),
+                "flow_time": 0.0}] + list(gs["evaluations"])
+        for r in sorted(pts, key=lambda r: r["scale"]):
+            rows.append({"loop": name, "scale": r["scale"],
+                         "sustained_reduction_pct": _pct(r["sustained"]),
+                         "paper_window_reduction_pct": _pct(r["paper"]),
+                         "cfd_time": r["flow_time"],
+                         "chosen": bool(abs(r["scale"] - gs["scale"]) < 1e-12)})
+    return rows
+
+
 def reference_rows(ref: dict[str, Any] | None) -> list[dict[str, Any]]:
     """Every CFD evaluation of the CFD-side search, in order.
 
