@@ -481,10 +481,22 @@ def test_quick_study_metrics_finite_and_consistent(quick):
     # search), 1.06 % (opposition, ROM), 0.19-0.27 % (adaptive loops, DRL); the bounds are
     # half (opposition) and a quarter (the others) of those
     methods = m["methods"]
+    loops = {"SS-ROM open_loop", "SS-ROM closed_loop", "SS-ROM mixed", "SS-ROM pressure mixed",
+             "POD-ROM open_loop"}
     assert set(methods) == {"opposition (ROM)", "opposition (CFD search)",
-                            "linear law (CFD search)", "SS-ROM open_loop", "SS-ROM closed_loop",
-                            "SS-ROM mixed", "SS-ROM pressure mixed", "POD-ROM open_loop",
-                            "TD3", "SAC"}
+                            "linear law (CFD search)", "TD3", "SAC", *loops,
+                            *(f"{name} + CFD gain" for name in loops)}
+    # the gain-ray search of every loop: its points, and the loop's own g = 1 competing
+    n_gs = cfg["adaptive"]["gain_search"]
+    for name in loops:
+        gs = m["adaptive"][name]["gain_search"]
+        assert len(gs["scales"]) == n_gs
+        lo, hi = cfg["adaptive"]["gain_range"]
+        assert all(lo < g < hi for g in gs["scales"])
+        best = max([1 - m["adaptive"][name]["best_metric"], *gs["sustained_drag_reductions"]])
+        assert gs["sustained_drag_reduction"] == pytest.approx(best, rel=1e-12)
+        assert gs["scale"] == 1.0 or gs["scale"] in gs["scales"]
+        assert gs["cfd_time_units"] == pytest.approx(n_gs * (ep["duration"] - ep["t_on"]))
     for name, f in methods.items():
         assert f["sustained_window"] == [ep["sustained_t0"], ep["final_duration"]], name
         assert f["diverged"] is None
@@ -514,10 +526,11 @@ def test_quick_study_metrics_finite_and_consistent(quick):
                  "SS-ROM pressure mixed", "POD-ROM open_loop"):
         assert methods[name]["reproduction_max_abs_cd"] < 1e-9, name
     # CFD time: uncontrolled, switch-on state, random (to t_end), opposition, over-bound
-    # check (from the switch-on), 2 episodes x 5 loops, the CFD search, 10 final evaluations
+    # check (from the switch-on), 2 episodes x 5 loops, the CFD search, the gain searches
+    # of the 5 loops, 15 final evaluations
     d, on = ep["duration"], ep["t_on"]
     expect = (d + on + cfg["rom"]["t_end"] + d + (d - on) + 2 * 5 * d + ref["n_cfd"] * (d - on)
-              + 10 * (ep["final_duration"] - on))
+              + 5 * n_gs * (d - on) + 15 * (ep["final_duration"] - on))
     assert m["flow_time_units"] == pytest.approx(expect, rel=1e-6)
     assert set(m["drl"]) >= {"td3", "sac"} and m["drl_status"] == "ran"
     assert len(m["drl"]["sac"]["mean_cd"]) == cfg["drl"]["episodes"]
@@ -536,6 +549,19 @@ def test_quick_study_controller_reruns_in_three_lines(quick, monkeypatch):
     w = (rec.t >= ep["sustained_t0"] - 1e-9) & (rec.t <= ep["final_duration"] + 1e-9)
     assert 1 - rec.cd[w].mean() / m["cd0"] == pytest.approx(
         m["methods"]["SS-ROM open_loop"]["best_sustained_drag_reduction"], abs=1e-9)
+
+
+def test_quick_study_gain_searched_controller_is_the_loops_law_scaled(quick):
+    from flowctl.cases.cylinder import load_controller
+
+    run, m, _ = quick
+    name = "SS-ROM open_loop"
+    c0 = load_controller(run / m["methods"][name]["controller"])
+    cg = load_controller(run / m["methods"][f"{name} + CFD gain"]["controller"])
+    assert cg.action_scale == m["adaptive"][name]["gain_search"]["scale"] * c0.action_scale
+    y = np.array([[0.05, -0.02], [-0.1, 0.04]]) + c0.y_bar
+    np.testing.assert_allclose(cg.actions(y), np.clip(
+        cg.action_scale / c0.action_scale * c0.actions(y), -c0.q_max, c0.q_max), rtol=1e-12)
 
 
 def test_quick_study_resume_recomputes_nothing(quick):

@@ -74,8 +74,10 @@ DEFAULTS: dict[str, Any] = {
     "flow": {"preset": "default", "q_max": 0.0, "cache_dir": "", "startup_max_time": 150.0},
     # executor / scheduler: see flowctl.executor ("local" or "dask"; "" = a local cluster
     # of `workers` processes); workers: processes for the independent loops and runs (1 =
-    # one after another in this process)
-    "run": {"progress": True, "workers": 1, "executor": "local", "scheduler": ""},
+    # one after another in this process). 2, one per core of a 2-core machine: the default
+    # preset measured there from an empty run directory and case cache, 1915 s with 1
+    # worker (the mixed loop, the open-loop loop and the CFD search one after another)
+    "run": {"progress": True, "workers": 2, "executor": "local", "scheduler": ""},
     # seed: control from 30, drag metric over 30 < t < 45 (the transient). Episodes run to
     # 130 so that every CFD evaluation also gives the sustained drag over 80 < t < 130 (50
     # time units, ending 100 after the switch-on), the figure the study ranks by; the final

@@ -405,6 +405,18 @@ def pipeline(ctx: StudyContext) -> CylinderResults:
                               key=key("flow", "drl")))
     log("steady base flow (selective frequency damping)")
     tasks.append(Task("base_flow", srf.base_flow_step, (case,), key=key("flow")))
+    # longest first, so that the workers finish together: DRL, the loops that train in
+    # closed loop (the ROM with the policy inside: ~2.5x an open-loop epoch), the open-loop
+    # loops, the CFD search, the base flow (default preset on 2 workers: the mixed loop
+    # ~600 s, the open-loop loop ~360 s, the search ~340 s, the base flow ~45 s)
+    def rank(t: Task) -> int:
+        if t.name.startswith("drl_"):
+            return 0
+        if t.name.startswith("loop_"):
+            return 2 if t.name.endswith("_open_loop") else 1
+        return 3 if t.name == "cfd_reference" else 4
+
+    tasks.sort(key=rank)
     b3 = R.batch(tasks, "reference, adaptive loops, DRL, base flow")
 
     res["reference"] = unpickled(b3["cfd_reference"][0]) if "cfd_reference" in b3 else None
