@@ -21,8 +21,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import math
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -43,6 +45,19 @@ __all__ = ["golden_section", "cfd_reference", "reference_task", "gain_search_tas
            "final_evaluations", "slug"]
 
 _GOLD = (math.sqrt(5.0) - 1.0) / 2.0
+
+
+@contextlib.contextmanager
+def _one_torch_thread() -> Iterator[None]:
+    """One torch thread inside (an executor task beside others on the same cores)."""
+    import torch
+
+    n_threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(n_threads)
 
 
 def slug(name: str) -> str:
@@ -155,7 +170,6 @@ def reference_task(case: Any, cfg: dict[str, Any], root: Path, resume: bool, cd0
         ``flow_time`` (all evaluations), ``flow_time_computed`` (those run now),
         ``substeps_computed``, ``substeps_reused`` (their step names).
     """
-    import torch
 
     store = RunStore(root, resume=resume)
     progress = bool(cfg["run"]["progress"])
@@ -164,18 +178,12 @@ def reference_task(case: Any, cfg: dict[str, Any], root: Path, resume: bool, cd0
         if progress:
             print(f"[cylinder study] {msg}", flush=True)
 
-    n_threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        # the evaluations run one after another here (each depends on the last)
-        with StepRunner(store, "", restore_nonfinite=True) as R:
-            ctx = {"case": case, "runner": R, "cfg": cfg, "cd0": cd0, "y_bar": y_bar,
-                   "state_on": state_on, "rom_every": rom_every, "log": log,
-                   "up_ref": up_ref}
-            ref = cfd_reference(ctx, K_rom=K_rom)
-            new = R.flow_time_new
-    finally:
-        torch.set_num_threads(n_threads)
+    # the evaluations run one after another here (each depends on the last)
+    with _one_torch_thread(), StepRunner(store, "", restore_nonfinite=True) as R:
+        ctx = {"case": case, "runner": R, "cfg": cfg, "cd0": cd0, "y_bar": y_bar,
+               "state_on": state_on, "rom_every": rom_every, "log": log, "up_ref": up_ref}
+        ref = cfd_reference(ctx, K_rom=K_rom)
+        new = R.flow_time_new
     return pickled(ref), {"flow_time": ref["flow_time"], "flow_time_computed": float(new),
                           "substeps_computed": list(store.computed),
                           "substeps_reused": list(store.reused)}
@@ -326,7 +334,6 @@ def gain_search_task(case: Any, cfg: dict[str, Any], root: Path, resume: bool, c
     """
     import copy
 
-    import torch
 
     ep, ad = cfg["episode"], cfg["adaptive"]
     fb = str(run.get("feedback", "diff"))
@@ -336,31 +343,26 @@ def gain_search_task(case: Any, cfg: dict[str, Any], root: Path, resume: bool, c
     ckey = _controller_key(law)
     store = RunStore(root / f"gain_search_{slug(name)}", resume=resume)
     rows: list[dict[str, Any]] = []
-    n_threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        with StepRunner(store, "", restore_nonfinite=True) as R:
-            def evaluate(g: float) -> float:
-                g = round(float(g), 12)
-                lg = copy.copy(law)
-                lg.action_scale = g
-                key = sf.section_key(cfg, "flow", "episode",
-                                     extra={"controller": ckey, "scale": g})
-                arr, meta = R.step(f"scale_{g:.6f}", lambda: sf.run_episode(
-                    ccfg, ep["duration"], t_on=ep["t_on"], rom_every=rom_every,
-                    controller=lg, state=state_on, t_state=ep["t_on"],
-                    label=f"{name} x {g:.4g}"), key=key)
-                m = sf.episode_metrics(np.asarray(arr["t_full"], float),
-                                       np.asarray(arr["cd_full"], float), float(cd0), ep)
-                rows.append({"scale": g, **m, "flow_time": float(meta.get("flow_time", 0.0)),
-                             "diverged": meta.get("diverged")})
-                return m["sustained"]
+    with _one_torch_thread(), StepRunner(store, "", restore_nonfinite=True) as R:
+        def evaluate(g: float) -> float:
+            g = round(float(g), 12)
+            lg = copy.copy(law)
+            lg.action_scale = g
+            key = sf.section_key(cfg, "flow", "episode",
+                                 extra={"controller": ckey, "scale": g})
+            arr, meta = R.step(f"scale_{g:.6f}", lambda: sf.run_episode(
+                ccfg, ep["duration"], t_on=ep["t_on"], rom_every=rom_every,
+                controller=lg, state=state_on, t_state=ep["t_on"],
+                label=f"{name} x {g:.4g}"), key=key)
+            m = sf.episode_metrics(np.asarray(arr["t_full"], float),
+                                   np.asarray(arr["cd_full"], float), float(cd0), ep)
+            rows.append({"scale": g, **m, "flow_time": float(meta.get("flow_time", 0.0)),
+                         "diverged": meta.get("diverged")})
+            return m["sustained"]
 
-            lo, hi = (float(v) for v in ad["gain_range"])
-            golden_section(evaluate, lo, hi, int(ad["gain_search"]))
-            new = R.flow_time_new
-    finally:
-        torch.set_num_threads(n_threads)
+        lo, hi = (float(v) for v in ad["gain_range"])
+        golden_section(evaluate, lo, hi, int(ad["gain_search"]))
+        new = R.flow_time_new
     best = min(rows, key=lambda r: (r["sustained"], abs(r["scale"] - 1.0)))
     scale, sus = best["scale"], best["sustained"]
     if not sus < float(run["best_metric"]):
@@ -527,16 +529,10 @@ def final_task(ccfg: Any, controller: Path, duration: float, t_on: float, rom_ev
     arrays, meta : dict
         :func:`flowctl.cases.cylinder.study_flow.run_episode`.
     """
-    import torch
-
-    n_threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    with _one_torch_thread():
         return sf.run_episode(ccfg, duration, t_on=t_on, rom_every=rom_every,
                               controller=load_controller(controller), state=state_on,
                               t_state=t_on, label=label, save_state=save_state)
-    finally:
-        torch.set_num_threads(n_threads)
 
 
 def final_tasks(case: Any, cfg: dict[str, Any], root: Path, state_on: Path, rom_every: int,
