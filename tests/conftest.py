@@ -52,8 +52,11 @@ def stored_quick_metrics():
 
     Every field but those the copy lists as ignored (wall times, cache paths) must agree:
     integers, strings, flags and list lengths exactly, floats to 1e-9 relative (one machine
-    repeats a quick run bit for bit; the margin covers another CPU's or BLAS build's rounding
-    of the same sums). Regenerate the copies with ``tools/update_quick_metrics.py``.
+    repeats a quick run bit for bit; the margin covers sums re-ordered by a thread count).
+    Another kind of CPU rounds differently, and the adaptive loops' training and the
+    searches cut off by a budget carry that into later digits: the copy records the machine
+    it was made on (``tools/update_quick_metrics.py``'s ``machine``), and a mismatch names
+    both. Regenerate the copies with ``tools/update_quick_metrics.py``.
     """
     import json
     from pathlib import Path
@@ -66,8 +69,13 @@ def stored_quick_metrics():
         assert doc["ignored"] == tool.IGNORED[study], "stored copy from another field list"
         out = []
         _differences(doc["metrics"], tool.comparable(study, metrics), study, out, 1e-9)
+        here = tool.machine()
+        where = ("" if doc.get("machine") == here else
+                 f" [copy made on {doc.get('machine', 'an unrecorded machine')}, this is "
+                 f"{here}: another CPU's rounding moves the loops' training and the cut-off "
+                 "searches]")
         assert not out, ("the quick preset's metrics moved from tests/data (regenerate with "
-                         "tools/update_quick_metrics.py if that is intended):\n"
+                         f"tools/update_quick_metrics.py if that is intended){where}:\n"
                          + "\n".join(out[:40]))
 
     return check

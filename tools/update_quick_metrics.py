@@ -117,6 +117,43 @@ def comparable(study: str, metrics: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def machine() -> str:
+    """The arithmetic a quick run's numbers depend on: CPU model and vector units.
+
+    A quick run repeats bit for bit on one machine; another CPU's kernels (numpy's and
+    torch's vector width, BLAS blocking) round the same sums differently, and the adaptive
+    loops' training and the searches that stop on a budget carry such differences into
+    every later digit. The stored copy records where it was made, and a mismatch names it.
+
+    Returns
+    -------
+    str
+        E.g. ``'AMD EPYC; numpy X86_V3 X86_V4 AVX512_ICL; torch AVX512'``.
+    """
+    import platform
+
+    import numpy as np
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as fh:
+            cpu = next(ln.split(":", 1)[1].strip() for ln in fh if ln.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    try:   # numpy's private table of the CPU features its kernels dispatch on
+        feats = np._core._multiarray_umath.__cpu_features__
+        simd = " ".join(sorted(k for k, v in feats.items() if v and k.startswith("X86_V")))
+    except AttributeError:
+        simd = "?"
+    try:
+        import torch
+
+        cap = torch.backends.cpu.get_cpu_capability()
+    except Exception:  # noqa: BLE001 - the fingerprint is informative only
+        cap = "?"
+    return f"{cpu}; numpy {simd}; torch {cap}"
+
+
 def write_copy(study: str, metrics: dict[str, Any], data: Path = DATA) -> Path:
     """Write ``quick_metrics_<study>.json`` from a quick run's metrics.
 
@@ -138,6 +175,7 @@ def write_copy(study: str, metrics: dict[str, Any], data: Path = DATA) -> Path:
     path = data / f"quick_metrics_{study}.json"
     doc = {"study": study, "preset": "quick", "ignored": IGNORED[study],
            "unordered": UNORDERED[study], "task_steps": TASK_STEPS[study],
+           "machine": machine(),
            "metrics": comparable(study, metrics)}
     path.write_text(json.dumps(doc, indent=1, sort_keys=True) + "\n", encoding="utf-8")
     return path

@@ -142,11 +142,11 @@ def _markov(P, N):
     return Y
 
 
-def _simulate_loop(P, b, a, N):
+def _simulate_loop(P, b, a, N, K=None):
     """Closed loop a = K(z) y of a discrete plant, by stepping both state spaces."""
     from flowctl.controllers import discrete_controller
 
-    K = control.ss(discrete_controller(b, a, P.dt))
+    K = control.ss(discrete_controller(b, a, P.dt)) if K is None else K
     A, B, C = (np.asarray(x, float) for x in (P.A, P.B, P.C))
     x, xk, z = np.zeros(A.shape[0]), np.zeros(K.nstates), np.zeros(N)
     for k in range(N):
@@ -174,6 +174,33 @@ def test_closed_loop_from_markov_is_the_simulated_loop():
         so.closed_loop_from_markov(Y[0], b, a)
     with pytest.raises(ValueError, match="do not match"):
         so.closed_loop_from_markov(Y, b, a[:, :1])
+
+
+def test_closed_loop_of_an_unstable_controller_in_a_stable_loop():
+    # the H2-optimal controller of this plant has a pole at 1.073 (the loop is stable): its
+    # impulse response grows like 1.073^k, e^70 over the record, so the loop cannot be had
+    # from the controller's Markov parameters; stepped as a state space it is exact
+    from flowctl.controllers import LTIController
+    from flowctl.design import h2_optimal
+
+    P = _plant(seed=11, n=4)
+    N = 1000
+    K = LTIController(h2_optimal(P, rho=0.01).controller).sys
+    assert np.max(np.abs(np.linalg.eigvals(K.A))) > 1.07
+    z, u = so.closed_loop_from_controller_ss(_markov(P, N), K.A, K.B, K.C, K.D)
+    ref = _simulate_loop(P, None, None, N, K=K)
+    assert np.max(np.abs(ref[-100:])) < 1e-6 * np.max(np.abs(ref))     # the loop decays
+    np.testing.assert_allclose(z[0], ref, rtol=0, atol=1e-11 * np.max(np.abs(ref)))
+    assert z.shape == u.shape == (1, N)
+    # a low-order controller gives the loop of closed_loop_from_markov
+    b, a = np.array([0.2, -0.1, 0.05]), np.array([0.3, -0.2])
+    from flowctl.controllers import discrete_controller
+    K2 = control.ss(discrete_controller(b, a, P.dt))
+    z2, _ = so.closed_loop_from_controller_ss(_markov(P, 300), K2.A, K2.B, K2.C, K2.D)
+    z1, _ = so.closed_loop_from_markov(_markov(P, 300), b[None], a[None])
+    np.testing.assert_allclose(z2, z1, rtol=0, atol=1e-12 * np.max(np.abs(z1)))
+    with pytest.raises(ValueError, match="SISO"):
+        so.closed_loop_from_controller_ss(_markov(P, 300), K2.A, np.ones((2, 2)), K2.C, K2.D)
 
 
 def test_search_treats_a_growing_response_as_infeasible():
@@ -401,8 +428,8 @@ def test_quick_study_flow_optimum(quick_run):
     # change of the flow's numerics or of the searches shows here, not only in a band
     assert opt[0]["h2_normalized_flow"] == pytest.approx(0.971969, rel=1e-4)
     assert opt[1]["h2_normalized_flow"] == pytest.approx(0.919343, rel=1e-3)
-    assert opt[2]["h2_normalized_flow"] == pytest.approx(0.892459, rel=1e-3)
-    assert rb["h2_normalized_flow"] == pytest.approx(0.606556, rel=1e-3)
+    assert opt[2]["h2_normalized_flow"] == pytest.approx(0.891688, rel=1e-3)
+    assert rb["h2_normalized_flow"] == pytest.approx(0.537525, rel=1e-3)
     lo, hi = opt[0]["bracket"]
     assert lo <= opt[0]["b"][0] <= hi and 0.5 * (hi - lo) <= 0.01 * abs(opt[0]["b"][0])
     csv = (out / "tables" / "h2_table.csv").read_text().splitlines()

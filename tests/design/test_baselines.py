@@ -436,3 +436,15 @@ def test_embed_order_bad_input():
         embed_order([np.nan, 0.1], [0.2], 2)
     with pytest.raises(TypeError, match="order"):
         embed_order([1.0], [], 1.5)
+
+
+def test_a_cut_off_search_returns_the_best_point_it_visited():
+    # IPOPT's iterates are not monotone in the cost: on this plant its 16th iterate has an
+    # H2 of 5.27 after 3.46 at the 8th. A start stopped by its iteration budget returns the
+    # best acceptable point it evaluated, so a larger budget (the same path, continued) can
+    # only do better
+    plant = resonant_plant(seed=5)
+    h2 = [fixed_order_h2(plant, 2, starts=1, seed=1, margin=1e-2, max_iter=m).h2
+          for m in (2, 4, 8, 16, 32)]
+    assert all(b <= a * (1 + 1e-12) for a, b in zip(h2, h2[1:])), h2
+    assert h2[-1] < h2[0]

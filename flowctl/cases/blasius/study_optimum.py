@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["closed_loop_from_markov", "closed_loop_from_controller_markov", "h2_verdict",
+__all__ = ["closed_loop_from_markov", "closed_loop_from_controller_ss", "h2_verdict",
            "markov_cost", "flow_cost", "split_coefficients", "search_order",
            "starts_for_order", "step_flow_optimum", "step_flow_line_search"]
 
@@ -105,32 +105,56 @@ def closed_loop_from_markov(Y: np.ndarray, b: np.ndarray, a: np.ndarray
     return _loop(Y, b, A)
 
 
-def closed_loop_from_controller_markov(Y: np.ndarray, k: np.ndarray
-                                       ) -> tuple[np.ndarray, np.ndarray]:
-    """As :func:`closed_loop_from_markov` for controllers given by their impulse responses.
+def closed_loop_from_controller_ss(Y: np.ndarray, A: np.ndarray, B: np.ndarray,
+                                   C: np.ndarray, D: np.ndarray
+                                   ) -> tuple[np.ndarray, np.ndarray]:
+    """As :func:`closed_loop_from_markov` for a state-space controller of any order.
+
+    The loop is stepped sample by sample: ``y_k = G_yw[k] + sum_{j>=1} G_ya[j] u_{k-j}``,
+    ``u_k = C x_k + D y_k``, ``x_{k+1} = A x_k + B y_k``, then ``z = G_zw + G_za u``. The
+    recursion is the closed loop itself, so round-off is carried by the closed loop's
+    dynamics: a controller that is unstable on its own (an H2-optimal controller often is)
+    in a stable loop gives the loop's response to round-off. Its impulse response (the series
+    of :func:`closed_loop_from_markov`) would grow like ``max|eig(A)|^N`` over the record
+    (``e^33`` for a pole at 1.0166 and 2000 samples) and the stable loop would be the
+    cancellation of such numbers: its verdict then depends on the machine's rounding.
 
     Parameters
     ----------
     Y : ndarray, shape (2, 2, N)
-        Plant Markov parameters.
-    k : ndarray, shape (m, N) or (N,)
-        Markov parameters of m controllers y_fb -> a (``k[:, 0]`` the feedthrough), e.g.
-        of a state-space controller of any order.
+        Plant Markov parameters (as :func:`closed_loop_from_markov`).
+    A, B, C, D : ndarray
+        Controller y_fb -> a, shapes (n, n), (n, 1), (1, n), (1, 1).
 
     Returns
     -------
-    z : ndarray, shape (m, N)
-    u : ndarray, shape (m, N)
+    z : ndarray, shape (1, N)
+        Closed-loop response w -> z_p (inf/NaN where the loop blew up in the record).
+    u : ndarray, shape (1, N)
+        The actuation.
     """
     Y = np.asarray(Y, float)
     if Y.ndim != 3 or Y.shape[:2] != (2, 2) or Y[0, 1, 0] != 0.0:
         raise ValueError(f"Y must have shape (2, 2, N) with Y[0, 1, 0] = 0, got {Y.shape}")
-    k = np.atleast_2d(np.asarray(k, float))
-    if k.shape[1] != Y.shape[2]:
-        raise ValueError(f"k must have N = {Y.shape[2]} samples, got {k.shape[1]}")
-    A = np.zeros_like(k)
-    A[:, 0] = 1.0
-    return _loop(Y, k, A)
+    A, B, C, D = (np.atleast_2d(np.asarray(M, float)) for M in (A, B, C, D))
+    n = A.shape[0]
+    if A.shape != (n, n) or B.shape != (n, 1) or C.shape != (1, n) or D.shape != (1, 1):
+        raise ValueError(f"the controller must be SISO with A (n, n), B (n, 1), C (1, n), "
+                         f"D (1, 1): got {A.shape}, {B.shape}, {C.shape}, {D.shape}")
+    N = Y.shape[2]
+    gyw, gya, gzw, gza = Y[0, 0], Y[0, 1], Y[1, 0], Y[1, 1]
+    b, c, d = B[:, 0], C[0], float(D[0, 0])
+    # u reversed in time: urev[N - 1 - i] = u_i, so the plant's sum over the past is one dot
+    urev = np.zeros(N)
+    x = np.zeros(n)
+    with np.errstate(over="ignore", invalid="ignore"):
+        for k in range(N):
+            y = gyw[k] + (gya[1:k + 1] @ urev[N - k:] if k else 0.0)
+            urev[N - 1 - k] = c @ x + d * y
+            x = A @ x + b * y
+        u = urev[::-1].copy()
+        z = gzw + np.convolve(gza, u)[:N]
+    return z[None], u[None]
 
 
 def _loop(Y: np.ndarray, b: np.ndarray, A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -155,7 +179,6 @@ def _loop(Y: np.ndarray, b: np.ndarray, A: np.ndarray) -> tuple[np.ndarray, np.n
         z = gzw[None] + _conv(u, gza[None], N)
         for i in np.flatnonzero(redo):
             z[i] = gzw + np.convolve(gza, u[i])[:N]
-    return z, u
     return z, u
 
 

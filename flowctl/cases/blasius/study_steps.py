@@ -522,22 +522,6 @@ def sweep_metrics(z: np.ndarray, dt: float, T: float, n_per: int, scale: float
 
 
 
-def _controller_markov(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray, N: int
-                       ) -> np.ndarray:
-    """Markov parameters (N,) of a SISO discrete state-space controller: D, CB, CAB, ..."""
-    k = np.zeros(N)
-    k[0] = float(np.ravel(D)[0])
-    x = np.asarray(B, float)[:, 0].copy()
-    c = np.asarray(C, float)[0]
-    A = np.asarray(A, float)
-    # an unstable controller's series overflows: inf/NaN, judged unstable by the caller
-    with np.errstate(over="ignore", invalid="ignore"):
-        for i in range(1, N):
-            k[i] = c @ x
-            x = A @ x
-    return k
-
-
 def step_h2_family(era_arr: dict, Y: np.ndarray, cfg: dict) -> tuple[dict, dict]:
     """H2-optimal controllers of the ERA-ROM with growing robustness, judged in the flow.
 
@@ -546,7 +530,7 @@ def step_h2_family(era_arr: dict, Y: np.ndarray, cfg: dict) -> tuple[dict, dict]
     for a lower-gain, better-damped controller that tolerates model error (the
     loop-transfer-recovery direction). Every ``h2.rho_family`` value is designed on the
     ERA-ROM and its closed loop evaluated exactly in the flow from the measured open-loop
-    responses (:func:`flowctl.cases.blasius.study_optimum.closed_loop_from_controller_markov`);
+    responses (:func:`flowctl.cases.blasius.study_optimum.closed_loop_from_controller_ss`);
     the best one stable in the flow is returned (then run in the flow by the study).
 
     Parameters
@@ -571,7 +555,6 @@ def step_h2_family(era_arr: dict, Y: np.ndarray, cfg: dict) -> tuple[dict, dict]
 
     plant = era_plant(era_arr, cfg["impulse"]["sample_dt"])
     cdt, tol = cfg["impulse"]["sample_dt"], cfg["h2"]["tail_tol"]
-    N = Y.shape[2]
     rows, best = [], None
     for rho in cfg["h2"]["rho_family"]:
         try:
@@ -581,8 +564,7 @@ def step_h2_family(era_arr: dict, Y: np.ndarray, cfg: dict) -> tuple[dict, dict]
                          "stable_in_flow": None, "error": f"{type(exc).__name__}: {exc}"})
             continue
         s = LTIController(res.controller).sys
-        k = _controller_markov(s.A, s.B, s.C, s.D, N)
-        z, _ = so.closed_loop_from_controller_markov(Y, k)
+        z, _ = so.closed_loop_from_controller_ss(Y, s.A, s.B, s.C, s.D)
         h, ok, _ = so.h2_verdict(z[0], Y[1, 0], cdt, tol)
         rows.append({"rho": float(rho), "h2_rom": float(res.h2 / res.h2_open_loop),
                      "h2_flow": h, "stable_in_flow": ok, "error": None})
