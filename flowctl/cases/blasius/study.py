@@ -129,7 +129,8 @@ DEFAULTS: dict[str, Any] = {
                "episodes": 3, "fractions": [0.125, 0.25, 0.5, 0.75, 1.0]},
     # rho_family: regularisations of the H2-optimal controllers of the ERA-ROM judged in
     # the flow for the stable bound (larger = more robust, lower gain); measured on the
-    # default grid: rho <= 1 diverges in the flow, 1.1 gives 0.468, 3 gives 0.705
+    # default grid: rho <= 0.07 unstable in the flow, 0.1 gives 0.250, 0.2 0.284, 1.1 0.467,
+    # 3 0.705
     "h2": {"tail_tol": 1.0e-3, "bound": True,
            "rho_family": [1.0e-2, 0.1, 0.2, 0.3, 0.5, 0.7, 1.0, 1.1, 1.25,
                           1.5, 2.0, 3.0]},
