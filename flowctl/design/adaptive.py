@@ -297,6 +297,7 @@ def adaptive_loop(
     rom_patience: int | None = None,
     ensemble: int = 1,
     disagreement_weight: float = 0.0,
+    proximal_weight: float = 0.0,
 ) -> AdaptiveResult:
     """Run the paper's adaptive ROM-based RL loop (section 2.3; settings of section 4.2).
 
@@ -417,6 +418,13 @@ def adaptive_loop(
         ``initial_data[0]``'s recorded states from their mean (``D = 1``: the members
         disagree by as much as the uncontrolled flow fluctuates). Needs ``ensemble >= 2``
         when > 0.
+    proximal_weight : float
+        Weight ``w >= 0`` of a trust region on the policy update of episodes ``k >= 1`` (not
+        in the paper): ``J = J_ROM + w J_ROM(pi_0) P`` with ``pi_0`` the update's start and
+        ``P = mean (pi(y) - pi_0(y))^2 / mean pi_0(y)^2`` over the feedback samples of the
+        last deployment, so a change of the law as large as the law itself costs as much
+        as its predicted cost. The ROM is fitted where the flow went under ``pi_0``; the term
+        keeps the update near there. Default 0: off.
 
     Returns
     -------
@@ -476,6 +484,7 @@ def adaptive_loop(
     disagreement_weight = positive(disagreement_weight, "disagreement_weight", strict=False)
     if disagreement_weight > 0 and ensemble < 2:
         raise ValueError("disagreement_weight > 0 needs ensemble >= 2")
+    proximal_weight = positive(proximal_weight, "proximal_weight", strict=False)
     fit_kwargs = dict(fit_kwargs or {})
     optimize_kwargs = dict(optimize_kwargs or {})
     reserved = {"mode", "epochs", "lr", "feedback", "early_stop", "stop_rel", "seed",
@@ -519,6 +528,7 @@ def adaptive_loop(
             **({"rom_options": {"validation": rom_validation, "patience": rom_patience,
                                 "ensemble": ensemble, "weight": disagreement_weight}}
                if (rom_validation is not None or ensemble > 1) else {}),
+            **({"proximal_weight": proximal_weight} if proximal_weight > 0 else {}),
         })
     members = [model] + [perturbed_copy(model, [seed, j]) for j in range(1, ensemble)]
     q_rec = np.asarray(initial_data[0].trajectory.q, dtype=float)
@@ -564,7 +574,8 @@ def adaptive_loop(
                     metric_ref=metric_ref, theta0=theta0, seed=seed,
                     fit_kwargs=fit_kwargs, optimize_kwargs=optimize_kwargs,
                     rom_validation=rom_validation, rom_patience=rom_patience,
-                    weight=disagreement_weight, spread_scale=spread_scale)
+                    weight=disagreement_weight, spread_scale=spread_scale,
+                    proximal_weight=proximal_weight)
                 records.append(rec)
                 datasets.append(dep)
                 ds_policies.append(pcopy)
@@ -586,6 +597,27 @@ def adaptive_loop(
     policy.load_state_dict(best.policy_state if best is not None else theta0)
     return AdaptiveResult(episodes=records, datasets=datasets, best=best, model=model,
                           policy=policy, ensemble=members[1:])
+
+
+def _proximal_term(policy: torch.nn.Module, members: list[ResidualStateSpace],
+                   groups: _RolloutGroups, fb: np.ndarray, rom_cost: Callable[..., Any],
+                   weight: float, spread_scale: float, last: Trajectory, w: float
+                   ) -> tuple[Callable[[], torch.Tensor], float]:
+    """The trust region of ``proximal_weight`` around the policy as it is now."""
+    dtype = module_dtype(policy)
+    X = torch.as_tensor(np.asarray(last.q, float) @ fb.T, dtype=dtype)
+    with torch.no_grad():
+        out0 = policy(X).detach()
+        j0 = float(groups.cost(members, policy, fb, rom_cost, weight, spread_scale))
+    size = float(torch.mean(out0 ** 2))
+    if not (size > 0 and math.isfinite(j0)):
+        return (lambda: torch.zeros((), dtype=dtype)), 0.0
+    scale = w * abs(j0) / size
+
+    def term() -> torch.Tensor:
+        return scale * torch.mean((policy(X) - out0) ** 2)
+
+    return term, scale
 
 
 def _relative_drop(history: Sequence[float]) -> float:
@@ -614,7 +646,8 @@ def _episode(k: int, *, deploy: DeployFn, members: list[ResidualStateSpace],
              stabilized: StabilizedTraining | None, metric_ref: float,
              theta0: dict[str, torch.Tensor], seed: int, fit_kwargs: dict[str, Any],
              optimize_kwargs: dict[str, Any], rom_validation: float | None,
-             rom_patience: int | None, weight: float, spread_scale: float
+             rom_patience: int | None, weight: float, spread_scale: float,
+             proximal_weight: float = 0.0
              ) -> tuple[EpisodeRecord, Deployment, torch.nn.Module]:
     """One episode: ROM update, policy update, deployment (see :func:`adaptive_loop`)."""
     t_start = time.perf_counter()
@@ -676,8 +709,16 @@ def _episode(k: int, *, deploy: DeployFn, members: list[ResidualStateSpace],
                 return repulsive_penalty(policy, bad_out, X, lambda_rep=stabilized.lambda_rep,
                                          tau=stabilized.tau)
 
+    prox = None
+    if proximal_weight > 0 and records and datasets[-1].trajectory is not None:
+        prox = _proximal_term(policy, members, groups, fb, rom_cost, weight, spread_scale,
+                              datasets[-1].trajectory, proximal_weight)
+        info["proximal_scale"] = prox[1]
+
     def loss_fn() -> torch.Tensor:
         j = groups.cost(members, policy, fb, rom_cost, weight, spread_scale)
+        if prox is not None:
+            j = j + prox[0]()
         return j if penalty is None else j + penalty()
 
     steps = policy_steps[0] if k == 0 else policy_steps[1]

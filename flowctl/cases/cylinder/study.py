@@ -134,6 +134,9 @@ DEFAULTS: dict[str, Any] = {
                  # ensemble of NODEs whose disagreement penalises the policy (1 = one model);
                  # off: not yet shown to raise the drag reduction in CFD
                  "validation": 0.0, "patience": 0, "ensemble": 1, "disagreement_weight": 0.0,
+                 # a trust region on each later policy update (flowctl.design.adaptive_loop
+                 # proximal_weight; 0 = off, the paper's loop)
+                 "proximal_weight": 0.0,
                  # the policy's cost on the ROM: "paper" int (up1^2 + up2^2) dt with up the
                  # velocity minus its uncontrolled mean; "fluctuation" the same about the
                  # window's own mean (flowctl.design.wake_cost centered=True), which does not
@@ -205,6 +208,7 @@ RANGES: dict[str, tuple[float | None, float | None]] = {
     "adaptive.tau": (1e-12, None), "adaptive.grid": (2, 1001), "adaptive.seed": (0, None),
     "adaptive.validation": (0.0, 0.5), "adaptive.patience": (0, 10**6),
     "adaptive.ensemble": (1, 10), "adaptive.disagreement_weight": (0.0, None),
+    "adaptive.proximal_weight": (0.0, None),
     "adaptive.cost_t0": (0.0, None),
     "pod.r_a": (1, 500), "pod.r_c": (1, 500), "pod.reg_rel": (0.0, 1.0),
     "pressure.hidden": (1, 4096), "pressure.epochs": (1, 10**6), "pressure.lr": (1e-12, 1.0),

@@ -470,6 +470,7 @@ def adaptive_run(cfg: dict, case: Any, root: Path, resume: bool, spec: dict,
         rom_validation=float(ad["validation"]) or None,
         rom_patience=int(ad["patience"]) or None,
         ensemble=int(ad["ensemble"]), disagreement_weight=float(ad["disagreement_weight"]),
+        proximal_weight=float(ad["proximal_weight"]),
         # what deploy and rom_cost depend on but the loop cannot see: a change recomputes
         key_extra={"flow": case.to_dict(), "episode": dict(ep), "rom": dict(cfg["rom"]),
                    "q_max": q_max, "rom_every": rom_every, "cd0": cd0, "J_ref": J_ref,
