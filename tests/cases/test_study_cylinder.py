@@ -37,6 +37,7 @@ else:  # pragma: no cover
     ({"gain": {"margin": 1.5}}, "gain.margin"),
     ({"adaptive": {"disagreement_weight": 1.0}}, "adaptive.disagreement_weight"),  # 1 model
     ({"adaptive": {"ensemble": 11}}, "adaptive.ensemble"),
+    ({"adaptive": {"proximal_weight": -0.5}}, "adaptive.proximal_weight"),
     ({"adaptive": {"cost": "drag"}}, "adaptive.cost"),
     ({"adaptive": {"cost_t0": 10.0}}, "adaptive.cost_t0"),          # before the control
     ({"adaptive": {"gain_search": -1}}, "adaptive.gain_search"),

@@ -636,3 +636,35 @@ def test_heldout_diagnostics_of_an_ensemble():
     assert d2["heldout_error"] < d2["heldout_error_ensemble"]     # the wrong member drags it
     assert d2["cost_ratio_ensemble"] == pytest.approx(
         d2["rom_cost_pred_ensemble"] / d2["cost_measured"], rel=1e-14)
+
+
+def _law_change(res: AdaptiveResult, k: int) -> float:
+    """Mean squared change of the deployed law from episode k-1 to k on episode k-1's data."""
+    _, policy = _fresh()
+    X = torch.as_tensor(res.datasets[len(res.datasets) - len(res.episodes) + k - 1]
+                        .trajectory.q @ FEEDBACK.T)
+    with torch.no_grad():
+        policy.load_state_dict(res.episodes[k - 1].policy_state)
+        before = policy(X)
+        policy.load_state_dict(res.episodes[k].policy_state)
+        return float(torch.mean((policy(X) - before) ** 2))
+
+
+def test_proximal_weight_keeps_the_update_near_the_deployed_law(tmp_path):
+    free = _loop(CountingDeploy(), 2)
+    held = _loop(CountingDeploy(), 2, proximal_weight=100.0, store=tmp_path / "prox")
+    # episode 0 has no deployed law to stay near: identical in both loops
+    for k, v in free.episodes[0].policy_state.items():
+        torch.testing.assert_close(held.episodes[0].policy_state[k], v, rtol=0, atol=0)
+    assert "proximal_scale" not in held.episodes[0].info
+    assert held.episodes[1].info["proximal_scale"] > 0
+    assert _law_change(held, 1) < 0.1 * _law_change(free, 1)
+    # the weight is part of the store's key: another weight recomputes, the same resumes
+    d = CountingDeploy()
+    _loop(d, 2, proximal_weight=100.0, store=tmp_path / "prox")
+    assert d.calls == []
+    d = CountingDeploy()
+    _loop(d, 2, proximal_weight=10.0, store=tmp_path / "prox")
+    assert d.calls == [0, 1]
+    with pytest.raises(ValueError, match="proximal_weight"):
+        _loop(CountingDeploy(), 1, proximal_weight=-1.0)
