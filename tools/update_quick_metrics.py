@@ -128,7 +128,7 @@ def machine() -> str:
     Returns
     -------
     str
-        E.g. ``'AMD EPYC; numpy X86_V3 X86_V4 AVX512_ICL; torch AVX512'``.
+        E.g. ``'AMD EPYC; numpy X86_V2 X86_V3 X86_V4; torch AVX512'``.
     """
     import platform
 

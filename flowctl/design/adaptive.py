@@ -607,7 +607,7 @@ def _proximal_term(policy: torch.nn.Module, members: list[ResidualStateSpace],
     dtype = module_dtype(policy)
     X = torch.as_tensor(np.asarray(last.q, float) @ fb.T, dtype=dtype)
     with torch.no_grad():
-        out0 = policy(X).detach()
+        out0 = policy(X)
         j0 = float(groups.cost(members, policy, fb, rom_cost, weight, spread_scale))
     size = float(torch.mean(out0 ** 2))
     if not (size > 0 and math.isfinite(j0)):

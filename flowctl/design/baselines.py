@@ -273,7 +273,7 @@ def fixed_order_h2(plant: control.StateSpace, order: int, *, starts: int = 8, se
             return np.nan, np.full(n_par, np.nan)
         J, g = prob.cost(th)
         if r <= accept and J < visited[0]:
-            visited[:] = [J, th.copy()]
+            visited[:] = [J, th.copy(), r]
         return J / J_ref, g * xscale / J_ref
 
     def g_scaled(xs: np.ndarray) -> tuple[float, np.ndarray]:
@@ -296,14 +296,14 @@ def fixed_order_h2(plant: control.StateSpace, order: int, *, starts: int = 8, se
 
     info: list[dict] = []
     best = None
-    # the best acceptable point a start evaluated: [J, theta]. Where IPOPT stops without
+    # the best acceptable point a start evaluated. Where IPOPT stops without
     # converging (its iteration budget, a non-smooth constraint), its last iterate is an
     # accident of the path, and the path of a non-converging run depends on the machine's
     # rounding; the best point visited can only improve on it and moves far less with it.
-    visited: list[Any] = [np.inf, None]
+    visited: list[Any] = []   # [J, theta, spectral radius], reset for each start
     for kind, th0 in candidates:
         status, iters = "error", 0
-        visited[:] = [np.inf, None]
+        visited[:] = [np.inf, None, np.inf]
         try:
             sol = solver(x0=th0 / xscale, lbg=-np.inf, ubg=bound)
             th = np.asarray(sol["x"], dtype=float).ravel() * xscale
@@ -315,10 +315,8 @@ def fixed_order_h2(plant: control.StateSpace, order: int, *, starts: int = 8, se
             th = th0.copy()
         r = prob.rho(th, gradient=False)[0] if np.all(np.isfinite(th)) else np.inf
         J = prob.cost(th)[0] if r <= accept else np.inf
-        if visited[1] is not None and visited[0] < J:
-            th = visited[1]
-            r = prob.rho(th, gradient=False)[0]
-            J = prob.cost(th)[0]
+        if visited[0] < J:
+            J, th, r = visited
         h2f = float(np.sqrt(J)) if np.isfinite(J) else np.inf
         b_f, a_f = prob.split(th)
         info.append({"kind": kind, "b_start": prob.split(th0)[0].copy(),

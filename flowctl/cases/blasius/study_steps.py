@@ -520,8 +520,6 @@ def sweep_metrics(z: np.ndarray, dt: float, T: float, n_per: int, scale: float
     return {k: np.asarray(v, float) for k, v in out.items()}
 
 
-
-
 def step_h2_family(era_arr: dict, Y: np.ndarray, cfg: dict) -> tuple[dict, dict]:
     """H2-optimal controllers of the ERA-ROM with growing robustness, judged in the flow.
 

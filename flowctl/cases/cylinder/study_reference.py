@@ -170,7 +170,6 @@ def reference_task(case: Any, cfg: dict[str, Any], root: Path, resume: bool, cd0
         ``flow_time`` (all evaluations), ``flow_time_computed`` (those run now),
         ``substeps_computed``, ``substeps_reused`` (their step names).
     """
-
     store = RunStore(root, resume=resume)
     progress = bool(cfg["run"]["progress"])
 
@@ -333,7 +332,6 @@ def gain_search_task(case: Any, cfg: dict[str, Any], root: Path, resume: bool, c
         ``flow_time``, ``flow_time_computed``, ``n_cfd``.
     """
     import copy
-
 
     ep, ad = cfg["episode"], cfg["adaptive"]
     fb = str(run.get("feedback", "diff"))
